@@ -1,0 +1,25 @@
+PYTHON ?= python
+DEMO_DATA := data/hopper_random_demo.hdf5
+
+.PHONY: install demo test lint bench
+
+install:
+	$(PYTHON) -m pip install -q -r requirements.txt
+	$(PYTHON) -m pip install -q --no-deps -e .
+
+# Make a small hopper dataset with the collector, train ReBRAC briefly, evaluate, plot.
+demo: install
+	$(PYTHON) -m offrl.collect --env hopper --policy random --steps 50000 --workers 2 --out $(DEMO_DATA)
+	rm -rf runs/demo
+	$(PYTHON) algorithms/rebrac.py --config configs/demo_hopper.yaml
+	@echo "learning curve: runs/demo/learning_curve.png, scores: runs/demo/final_scores.json"
+
+test: install
+	$(PYTHON) -m ruff check .
+	$(PYTHON) -m pytest -q
+
+lint:
+	$(PYTHON) -m ruff check .
+
+bench:
+	$(PYTHON) bench/rebrac_speed.py --baseline

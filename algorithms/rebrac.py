@@ -1,0 +1,171 @@
+"""ReBRAC: Revisited Behavior-Regularized Actor-Critic (Tarasov et al., 2023), in JAX with vmapped seeds.
+
+TD3+BC with a per-dataset BC weight in the actor (beta1, `actor_bc_coef`) and in the critic target (beta2,
+`critic_bc_coef`), LayerNorm critics, large batches, and the actor's Q term normalised by 1 / mean|Q|. Defaults
+follow CORL's JAX implementation; per-dataset betas live in configs/<env>_<dataset>.yaml.
+
+    python algorithms/rebrac.py --config configs/walker2d_medium.yaml [--num_seeds 5] [--rebrac.actor_bc_coef 0.1]
+
+The delayed actor update is a scan structure, not a per-step `lax.cond`: one scan step does a full update
+(critic, then actor on the new critic, then both targets) followed by policy_freq - 1 critic-only updates, which
+is CORL's schedule (actor and targets on updates 0, 2, 4, ... of every epoch).
+"""
+
+
+from dataclasses import dataclass, field
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import optax
+
+from offrl.config import TrainConfig, load_config
+from offrl.datasets import Transitions
+from offrl.networks import CriticEnsemble, DeterministicActor, Learner
+from offrl.replay import sample_uniform
+from offrl.training import Algorithm, load_training_data, train
+
+
+@dataclass
+class ReBRACParams:
+    actor_lr: float = 1e-3
+    critic_lr: float = 1e-3
+    hidden_dim: int = 256
+    num_layers: int = 3  # hidden layers of actor and critics
+    actor_layer_norm: bool = False
+    critic_layer_norm: bool = True
+    num_critics: int = 2
+    batch_size: int = 1024
+    gamma: float = 0.99
+    tau: float = 5e-3  # Polyak rate of both targets
+    policy_noise: float = 0.2  # std of the target policy smoothing noise
+    noise_clip: float = 0.5
+    policy_freq: int = 2  # critic updates per actor (and target) update
+    actor_bc_coef: float = 1e-3  # beta1
+    critic_bc_coef: float = 1e-3  # beta2
+    normalize_q: bool = True  # lambda = 1 / mean|Q| in the actor loss
+
+
+@dataclass
+class ReBRACConfig(TrainConfig):
+    rebrac: ReBRACParams = field(default_factory=ReBRACParams)
+
+
+class ReBRACState(NamedTuple):
+    actor: Learner
+    critic: Learner
+    key: jax.Array
+
+
+class ActorCritic(NamedTuple):
+    """ReBRAC's networks, optimisers and hyperparameters: the pure update functions close over it."""
+
+    actor: DeterministicActor
+    critic: CriticEnsemble
+    actor_opt: optax.GradientTransformation
+    critic_opt: optax.GradientTransformation
+    p: ReBRACParams
+
+    @classmethod
+    def create(cls, p: ReBRACParams, action_dim: int) -> "ActorCritic":
+        hidden = (p.hidden_dim,) * p.num_layers
+        return cls(DeterministicActor(action_dim, hidden, p.actor_layer_norm),
+                   CriticEnsemble(p.num_critics, hidden, p.critic_layer_norm),
+                   optax.adam(p.actor_lr), optax.adam(p.critic_lr), p)
+
+    def init(self, key: jax.Array, obs_dim: int, action_dim: int) -> ReBRACState:
+        key, actor_key, critic_key = jax.random.split(key, 3)
+        obs, action = jnp.zeros((1, obs_dim)), jnp.zeros((1, action_dim))
+        actor = Learner.create(self.actor.init(actor_key, obs), self.actor_opt)
+        critic = Learner.create(self.critic.init(critic_key, obs, action), self.critic_opt)
+        return ReBRACState(actor, critic, key)
+
+    # losses
+    def critic_target(self, state: ReBRACState, batch: Transitions, key: jax.Array) -> jax.Array:
+        """r + gamma (1 - done) (min_i Q'_i(s', a') - beta2 ||a' - a'_data||^2), a' = pi'(s') + clipped noise."""
+        p = self.p
+        next_actions = self.actor.apply(state.actor.target_params, batch.next_observations)
+        noise = jnp.clip(p.policy_noise * jax.random.normal(key, next_actions.shape), -p.noise_clip, p.noise_clip)
+        next_actions = jnp.clip(next_actions + noise, -1.0, 1.0)
+        bc_penalty = jnp.sum((next_actions - batch.next_actions) ** 2, axis=-1)
+        next_q = self.critic.apply(state.critic.target_params, batch.next_observations, next_actions).min(0)
+        return batch.rewards + (1.0 - batch.dones) * p.gamma * (next_q - p.critic_bc_coef * bc_penalty)
+
+    def critic_loss(self, critic_params, batch: Transitions, target: jax.Array):
+        q = self.critic.apply(critic_params, batch.observations, batch.actions)  # [num_critics, B]
+        loss = ((q - target[None]) ** 2).mean(1).sum(0)
+        return loss, {"critic_loss": loss, "q_mean": q.mean()}
+
+    def actor_loss(self, actor_params, critic_params, batch: Transitions):
+        """mean(beta1 ||pi(s) - a||^2 - lambda min_i Q_i(s, pi(s))), lambda = sg(1 / mean|Q|)."""
+        p = self.p
+        actions = self.actor.apply(actor_params, batch.observations)
+        bc_penalty = jnp.sum((actions - batch.actions) ** 2, axis=-1)
+        q = self.critic.apply(critic_params, batch.observations, actions).min(0)
+        lmbda = jax.lax.stop_gradient(1.0 / jnp.abs(q).mean()) if p.normalize_q else 1.0
+        loss = jnp.mean(p.actor_bc_coef * bc_penalty - lmbda * q)
+        return loss, {"actor_loss": loss, "bc_mse": bc_penalty.mean(), "lambda": lmbda}
+
+    # updates
+    def update_critic(self, state: ReBRACState, batch: Transitions, key: jax.Array):
+        target = self.critic_target(state, batch, key)
+        grads, info = jax.grad(self.critic_loss, has_aux=True)(state.critic.params, batch, target)
+        return state._replace(critic=state.critic.apply_gradients(grads, self.critic_opt)), info
+
+    def update_actor(self, state: ReBRACState, batch: Transitions):
+        """Actor step on the current critic, then both Polyak targets."""
+        grads, info = jax.grad(self.actor_loss, has_aux=True)(state.actor.params, state.critic.params, batch)
+        actor = state.actor.apply_gradients(grads, self.actor_opt).update_target(self.p.tau)
+        return state._replace(actor=actor, critic=state.critic.update_target(self.p.tau)), info
+
+    def update_group(self, state: ReBRACState, batches: Transitions):
+        """One full update then policy_freq - 1 critic-only updates; `batches` has a leading policy_freq axis."""
+        key, *noise_keys = jax.random.split(state.key, self.p.policy_freq + 1)
+        state = state._replace(key=key)
+        first = jax.tree.map(lambda x: x[0], batches)
+        state, critic_info = self.update_critic(state, first, noise_keys[0])
+        state, actor_info = self.update_actor(state, first)
+        for i in range(1, self.p.policy_freq):
+            state, _ = self.update_critic(state, jax.tree.map(lambda x, i=i: x[i], batches), noise_keys[i])
+        return state, {**critic_info, **actor_info}
+
+
+def make_epoch(ac: ActorCritic, updates_per_epoch: int, unroll: int = 1):
+    """One seed's epoch: `updates_per_epoch` updates as a scan over groups of policy_freq updates."""
+    p = ac.p
+    if updates_per_epoch % p.policy_freq:
+        raise ValueError(f"updates_per_epoch ({updates_per_epoch}) must be a multiple of "
+                         f"rebrac.policy_freq ({p.policy_freq})")
+
+    def epoch(state: ReBRACState, data: Transitions):
+        def step(state, _):
+            key, sample_key = jax.random.split(state.key)
+            batches = sample_uniform(sample_key, data, (p.policy_freq, p.batch_size))
+            return ac.update_group(state._replace(key=key), batches)
+
+        state, info = jax.lax.scan(step, state, length=updates_per_epoch // p.policy_freq, unroll=unroll)
+        return state, jax.tree.map(jnp.mean, info)
+
+    return epoch
+
+
+def make_algorithm(config: ReBRACConfig, obs_dim: int, action_dim: int) -> Algorithm:
+    ac = ActorCritic.create(config.rebrac, action_dim)
+    return Algorithm(
+        name="rebrac",
+        init=lambda key: ac.init(key, obs_dim, action_dim),
+        epoch=make_epoch(ac, config.updates_per_epoch, config.scan_unroll),
+        policy_params=lambda state: state.actor.params,
+        act=ac.actor.apply,
+    )
+
+
+def main(argv=None) -> dict:
+    config = load_config(ReBRACConfig, "rebrac", argv)
+    dataset, normalizer, data = load_training_data(config)
+    algorithm = make_algorithm(config, dataset.spec.obs_dim, dataset.spec.action_dim)
+    return train(config, algorithm, dataset, normalizer, data)
+
+
+if __name__ == "__main__":
+    main()

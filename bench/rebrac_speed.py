@@ -1,0 +1,106 @@
+"""ReBRAC training speed: updates per second on a 1M-transition dataset for 1, 5 and 10 vmapped seeds.
+
+    python bench/rebrac_speed.py [--seeds 1 5 10] [--epochs 3] [--size 1000000] [--unroll 1 4] [--baseline]
+
+Runs on JAX's default backend (the GPU when there is one; JAX_PLATFORMS=cpu forces the CPU). Each row times whole
+jitted epochs of 1000 updates after one warm-up epoch, excluding evaluation. `--baseline` also times, in the same
+process, an epoch with CORL's loop structure (a fori_loop with a per-update lax.cond between the full and the
+critic-only update) over the same networks and losses, so the gain from the scan structure is a ratio measured on
+the same card. Speed does not depend on the data's values, so the dataset is random with hopper's shapes.
+"""
+
+import argparse
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from algorithms.rebrac import ActorCritic, ReBRACParams, make_epoch
+from offrl.datasets import Transitions
+from offrl.replay import sample_uniform
+from offrl.seeds import vmap_seeds
+
+OBS_DIM, ACTION_DIM = 11, 3
+
+
+def random_dataset(size: int) -> Transitions:
+    rng = np.random.default_rng(0)
+    obs = rng.standard_normal((size, OBS_DIM), np.float32)
+    act = rng.uniform(-1, 1, (size, ACTION_DIM)).astype(np.float32)
+    return jax.device_put(Transitions(obs, act, rng.standard_normal(size, np.float32), obs[::-1].copy(),
+                                      act[::-1].copy(), (rng.random(size) < 0.01).astype(np.float32)))
+
+
+def corl_style_epoch(ac: ActorCritic, updates: int):
+    """CORL's structure: fori_loop over updates, lax.cond(i % policy_freq == 0, full, critic-only)."""
+
+    def epoch(state, data):
+        def full(state, batch, key):
+            state, c = ac.update_critic(state, batch, key)
+            state, _ = ac.update_actor(state, batch)
+            return state, c["critic_loss"]
+
+        def critic_only(state, batch, key):
+            state, c = ac.update_critic(state, batch, key)
+            return state, c["critic_loss"]
+
+        def body(i, carry):
+            state, total = carry
+            key, sample_key, noise_key = jax.random.split(state.key, 3)
+            batch = sample_uniform(sample_key, data, (ac.p.batch_size,))
+            state, loss = jax.lax.cond(i % ac.p.policy_freq == 0, full, critic_only,
+                                       state._replace(key=key), batch, noise_key)
+            return state, total + loss
+
+        state, total = jax.lax.fori_loop(0, updates, body, (state, 0.0))
+        return state, {"critic_loss": total / updates}
+
+    return epoch
+
+
+def time_epochs(epoch, ac, seeds: int, data, epochs: int) -> float:
+    """Seconds per epoch of `seeds` vmapped seeds, after a warm-up epoch that compiles."""
+    keys = jax.vmap(jax.random.PRNGKey)(jnp.arange(seeds))
+    state = jax.jit(vmap_seeds(lambda k: ac.init(k, OBS_DIM, ACTION_DIM)))(keys)
+    fn = jax.jit(vmap_seeds(epoch, in_axes=(0, None)), donate_argnums=0)
+    state, info = fn(state, data)
+    jax.block_until_ready(info)
+    tic = time.perf_counter()
+    for _ in range(epochs):
+        state, info = fn(state, data)
+    jax.block_until_ready(info)
+    return (time.perf_counter() - tic) / epochs
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--seeds", type=int, nargs="+", default=[1, 5, 10])
+    parser.add_argument("--epochs", type=int, default=3)
+    parser.add_argument("--updates", type=int, default=1000)
+    parser.add_argument("--size", type=int, default=1_000_000)
+    parser.add_argument("--batch_size", type=int, default=1024)
+    parser.add_argument("--unroll", type=int, nargs="+", default=[1])
+    parser.add_argument("--baseline", action="store_true")
+    args = parser.parse_args()
+    device = jax.devices()[0]
+    print(f"device: {device.platform} {device.device_kind}; jax {jax.__version__}; dataset {args.size} "
+          f"transitions; batch {args.batch_size}; {args.updates} updates per epoch; {args.epochs} timed epochs")
+    data = random_dataset(args.size)
+    ac = ActorCritic.create(ReBRACParams(batch_size=args.batch_size), ACTION_DIM)
+    variants = [(f"scan, unroll {u}", make_epoch(ac, args.updates, u)) for u in args.unroll]
+    if args.baseline:
+        variants.append(("CORL-style fori_loop + lax.cond", corl_style_epoch(ac, args.updates)))
+    print("| loop | seeds | updates/s (each seed) | seed-updates/s | wall-clock vs 1 seed |")
+    print("|---|---|---|---|---|")
+    for name, epoch in variants:
+        one = None
+        for seeds in args.seeds:
+            seconds = time_epochs(epoch, ac, seeds, data, args.epochs)
+            one = one or (seconds if seeds == args.seeds[0] else None)
+            rate = args.updates / seconds
+            print(f"| {name} | {seeds} | {rate:,.0f} | {rate * seeds:,.0f} | {seconds / one:.2f}x |", flush=True)
+
+
+if __name__ == "__main__":
+    main()

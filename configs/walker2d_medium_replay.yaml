@@ -1,0 +1,7 @@
+# D4RL walker2d-medium-replay-v2. Shared fields first, then one section per algorithm.
+dataset: walker2d-medium-replay-v2
+
+# ReBRAC (algorithms/rebrac.py): beta1 / beta2 as published for this dataset (ReBRAC paper, CORL configs).
+rebrac:
+  actor_bc_coef: 0.05
+  critic_bc_coef: 0.01

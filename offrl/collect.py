@@ -1,0 +1,105 @@
+"""Make a D4RL-format dataset by rolling a behaviour policy in Gymnasium.
+
+    python -m offrl.collect --env hopper --policy random --steps 100000 --out hopper_random.hdf5
+    python -m offrl.collect --env hopper --policy sac_hopper.npz --steps 1000000 --noise 0.1 --workers 8 --out f.hdf5
+
+Each worker runs its own environment with its own seed and collects its share of steps; their arrays are
+concatenated. Episodes end on termination (`terminals`) or the 1000-step time limit (`timeouts`); the last,
+unfinished episode of each worker is marked as a time-out, which is what D4RL's loaders expect.
+"""
+
+from __future__ import annotations
+
+import argparse
+import multiprocessing
+from pathlib import Path
+
+import h5py
+import numpy as np
+
+from offrl.envs import env_spec, make_env
+from offrl.policies import load_policy
+
+
+def rollout(env_name: str, policy_name: str, steps: int, noise: float, seed: int) -> dict[str, np.ndarray]:
+    """`steps` environment steps of the policy, with N(0, noise^2) action noise clipped to [-1, 1]."""
+    spec = env_spec(env_name)
+    env = make_env(spec)
+    policy = load_policy(policy_name, spec.obs_dim, spec.action_dim)
+    rng = np.random.default_rng(seed)
+    keys = ("observations", "actions", "rewards", "terminals", "timeouts", "next_observations", "qpos", "qvel")
+    out: dict[str, list] = {k: [] for k in keys}
+    obs, _ = env.reset(seed=seed)
+    for t in range(steps):
+        data = env.unwrapped.data
+        out["qpos"].append(data.qpos.copy())
+        out["qvel"].append(data.qvel.copy())
+        action = policy(obs, rng)
+        if noise > 0:
+            action = np.clip(action + noise * rng.standard_normal(action.shape), -1.0, 1.0).astype(np.float32)
+        next_obs, reward, terminated, truncated, _ = env.step(action)
+        truncated = truncated or (t == steps - 1 and not terminated)
+        for key, value in zip(keys, (obs, action, reward, terminated, truncated, next_obs)):
+            out[key].append(value)
+        obs = env.reset()[0] if terminated or truncated else next_obs
+    env.close()
+    dtypes = {"terminals": bool, "timeouts": bool}
+    return {k: np.asarray(v, dtypes.get(k, np.float32)) for k, v in out.items()}
+
+
+def _rollout_job(args):
+    return rollout(*args)
+
+
+def collect(env: str, policy: str, steps: int, out: str, noise: float = 0.0, workers: int = 1,
+            seed: int = 0) -> Path:
+    """Collect `steps` transitions with `workers` processes and write them to `out` (D4RL's layout)."""
+    if steps < 2:
+        raise ValueError(f"--steps must be at least 2, got {steps}")
+    spec = env_spec(env)
+    load_policy(policy, spec.obs_dim, spec.action_dim)  # fail here, not inside a worker
+    shares = [steps // workers + (w < steps % workers) for w in range(workers)]
+    jobs = [(spec.name, policy, n, noise, seed * 1000 + w) for w, n in enumerate(shares) if n > 0]
+    if len(jobs) == 1:
+        parts = [_rollout_job(jobs[0])]
+    else:
+        with multiprocessing.get_context("spawn").Pool(len(jobs)) as pool:
+            parts = pool.map(_rollout_job, jobs)
+    arrays = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+    path = Path(out)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with h5py.File(path, "w") as f:
+        for key in ("observations", "actions", "rewards", "terminals", "timeouts", "next_observations"):
+            f.create_dataset(key, data=arrays[key])
+        f.create_dataset("infos/qpos", data=arrays["qpos"])
+        f.create_dataset("infos/qvel", data=arrays["qvel"])
+        f.create_dataset("metadata/env", data=spec.gym_id)
+        f.create_dataset("metadata/policy", data=str(policy))
+        f.create_dataset("metadata/noise", data=noise)
+        f.create_dataset("metadata/seed", data=seed)
+        f.create_dataset("metadata/workers", data=len(jobs))
+    return path
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--env", required=True, help="hopper, halfcheetah or walker2d")
+    parser.add_argument("--policy", default="random", help="'random', a SAC .npz or a project actor_seed<k>.npz")
+    parser.add_argument("--steps", type=int, required=True, help="number of transitions to collect")
+    parser.add_argument("--out", required=True, help="hdf5 file to write")
+    parser.add_argument("--noise", type=float, default=0.0, help="std of Gaussian action noise")
+    parser.add_argument("--workers", type=int, default=1, help="parallel collector processes")
+    parser.add_argument("--seed", type=int, default=0)
+    args = parser.parse_args(argv)
+    path = collect(args.env, args.policy, args.steps, args.out, args.noise, args.workers, args.seed)
+    with h5py.File(path, "r") as f:
+        rewards, ends = f["rewards"][()], f["terminals"][()] | f["timeouts"][()]
+    from offrl.datasets import episode_returns
+
+    returns = episode_returns({"rewards": rewards, "terminals": ends, "timeouts": ends})
+    print(f"wrote {path}: {len(rewards)} steps, {len(returns)} episodes, "
+          f"return {returns.mean():.1f} +/- {returns.std():.1f}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,247 @@
+"""Offline datasets: D4RL hdf5 files and local Minari datasets, turned into (s, a, r, s', a', done) transitions.
+
+Transitions are built the way D4RL's `qlearning_dataset` builds them: step i pairs with step i + 1, steps that end
+an episode by time limit (`timeouts`) are dropped because their successor belongs to the next episode, terminal
+steps are kept (their successor is masked by `done`), and the last row of the arrays is dropped as an episode
+boundary. ReBRAC's critic penalty also needs the dataset's next action, a'_i = a_{i+1}.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+from typing import NamedTuple
+
+import h5py
+import numpy as np
+
+from offrl.envs import EnvSpec, env_spec, parse_dataset_name
+
+REQUIRED_KEYS = ("observations", "actions", "rewards", "terminals", "timeouts")
+D4RL_HELP = (
+    "Download it with D4RL (`d4rl.qlearning_dataset(gym.make(name))` caches it there) or from D4RL's "
+    "gym_mujoco_v2 file list, set D4RL_DATASET_DIR to the folder holding it, pass dataset_path, "
+    "or make a D4RL-format file with `python -m offrl.collect`."
+)
+
+
+class DatasetError(ValueError):
+    """A dataset that cannot be used, with the file and the reason in the message."""
+
+
+class Transitions(NamedTuple):
+    observations: np.ndarray  # [N, obs_dim] float32
+    actions: np.ndarray  # [N, action_dim]
+    rewards: np.ndarray  # [N]
+    next_observations: np.ndarray  # [N, obs_dim]
+    next_actions: np.ndarray  # [N, action_dim]
+    dones: np.ndarray  # [N] 1.0 where the episode terminated (not on time-outs)
+
+    @property
+    def size(self) -> int:
+        return self.rewards.shape[0]
+
+
+class Dataset(NamedTuple):
+    transitions: Transitions
+    spec: EnvSpec
+    source: str  # the file or folder it was read from
+    episode_returns: np.ndarray  # undiscounted return of every episode in the file, whole or cut
+
+
+def d4rl_dataset_dir() -> Path:
+    return Path(os.environ.get("D4RL_DATASET_DIR", "~/.d4rl/datasets")).expanduser()
+
+
+def minari_dataset_dir() -> Path:
+    return Path(os.environ.get("MINARI_DATASETS_PATH", "~/.minari/datasets")).expanduser()
+
+
+def d4rl_file_name(dataset: str) -> str:
+    """D4RL's cache name: "hopper-medium-replay-v2" -> "hopper_medium_replay-v2.hdf5"."""
+    spec, kind, version = parse_dataset_name(dataset)
+    return f"{spec.name}_{kind.replace('-', '_')}-{version}.hdf5"
+
+
+def resolve_dataset(dataset: str = "", dataset_path: str = "", env: str = "") -> tuple[Path, EnvSpec | None]:
+    """Where a dataset lives and which environment it belongs to (None: read it from the file's metadata)."""
+    spec = env_spec(env) if env else None
+    if dataset_path:
+        path = Path(dataset_path).expanduser()
+        if not path.exists():
+            raise DatasetError(f"dataset_path {str(path)!r} does not exist. {D4RL_HELP}")
+        if spec is None and dataset and not dataset.startswith("minari:"):
+            spec = parse_dataset_name(dataset)[0]
+        return path, spec
+    if not dataset:
+        raise DatasetError("no dataset given: set `dataset` (e.g. hopper-medium-v2) or `dataset_path`")
+    if dataset.startswith("minari:"):
+        dataset_id = dataset.removeprefix("minari:")
+        path = minari_dataset_dir() / dataset_id
+        if not path.exists():
+            raise DatasetError(
+                f"Minari dataset {dataset_id!r} not found at {str(path)!r}: nothing is downloaded here. "
+                f"Run `minari download {dataset_id}` or set MINARI_DATASETS_PATH to the folder holding it."
+            )
+        return path, spec
+    file_spec = parse_dataset_name(dataset)[0]
+    path = d4rl_dataset_dir() / d4rl_file_name(dataset)
+    if not path.exists():
+        raise DatasetError(f"dataset {dataset!r} not found: looked for {str(path)!r}. {D4RL_HELP}")
+    return path, spec or file_spec
+
+
+def read_d4rl_file(path: Path) -> tuple[dict[str, np.ndarray], str]:
+    """The flat D4RL arrays of an hdf5 file and its environment name from metadata ("" if absent)."""
+    try:
+        with h5py.File(path, "r") as f:
+            missing = [k for k in REQUIRED_KEYS if k not in f]
+            if missing:
+                raise DatasetError(
+                    f"{path}: missing keys {missing}; a D4RL file has {list(REQUIRED_KEYS)} "
+                    f"(found {sorted(f.keys())})"
+                )
+            arrays = {k: np.asarray(f[k][()]) for k in REQUIRED_KEYS}
+            env = f["metadata/env"][()] if "metadata/env" in f else b""
+    except OSError as error:
+        raise DatasetError(f"{path}: not a readable hdf5 file ({error})") from error
+    return arrays, env.decode() if isinstance(env, bytes) else str(env)
+
+
+def read_minari_folder(path: Path) -> tuple[dict[str, np.ndarray], str, np.ndarray]:
+    """A local Minari dataset (data/main_data.hdf5 with one group per episode) as flat D4RL arrays.
+
+    Each episode of T steps has T + 1 observations. It becomes T + 1 rows, the last one a time-out row holding the
+    final observation, so the D4RL rule pairs every step with its true successor. A last step that was truncated
+    (or never ended) is dropped as D4RL drops time-out steps: its next action is unknown.
+    """
+    data_file = path / "data" / "main_data.hdf5"
+    if not data_file.exists():
+        raise DatasetError(f"{path}: not a Minari dataset folder (no {data_file})")
+    columns: dict[str, list[np.ndarray]] = {k: [] for k in REQUIRED_KEYS}
+    returns = []
+    with h5py.File(data_file, "r") as f:
+        names = sorted((k for k in f if k.startswith("episode_")), key=lambda k: int(k.split("_")[1]))
+        for name in names:
+            episode = f[name]
+            missing = [k for k in ("observations", "actions", "rewards", "terminations") if k not in episode]
+            if missing:
+                raise DatasetError(f"{data_file}: episode {name} lacks {missing}")
+            observations, actions = np.asarray(episode["observations"]), np.asarray(episode["actions"])
+            steps = len(actions)
+            if steps == 0 or observations.shape[0] != steps + 1:
+                raise DatasetError(f"{data_file}: episode {name} has {observations.shape[0]} observations "
+                                   f"for {steps} steps; Minari stores steps + 1")
+            terminals = np.zeros(steps + 1, bool)
+            terminals[:steps] = np.asarray(episode["terminations"], bool)
+            timeouts = np.zeros(steps + 1, bool)
+            timeouts[steps - 1] = not terminals[steps - 1]
+            timeouts[steps] = True
+            columns["observations"].append(observations)
+            columns["actions"].append(np.concatenate([actions, actions[-1:]]))
+            columns["rewards"].append(np.concatenate([np.asarray(episode["rewards"]), [0.0]]))
+            columns["terminals"].append(terminals)
+            columns["timeouts"].append(timeouts)
+            returns.append(float(np.sum(episode["rewards"])))
+    if not names:
+        raise DatasetError(f"{data_file}: the dataset holds no episodes")
+    env = ""
+    metadata = path / "data" / "metadata.json"
+    if metadata.exists():
+        env_spec_json = json.loads(metadata.read_text()).get("env_spec") or "{}"
+        env = json.loads(env_spec_json).get("id", "")
+    return {k: np.concatenate(v) for k, v in columns.items()}, env, np.asarray(returns)
+
+
+def validate_arrays(arrays: dict[str, np.ndarray], spec: EnvSpec, source: str) -> None:
+    """Raise a DatasetError naming the file and the problem for arrays that do not describe `spec`'s task."""
+    n = len(arrays["observations"])
+    if n < 2:
+        raise DatasetError(f"{source}: the dataset is empty ({n} rows); it needs at least two steps")
+    for key, value in arrays.items():
+        if len(value) != n:
+            raise DatasetError(f"{source}: '{key}' has {len(value)} rows but 'observations' has {n}")
+    expected = {"observations": (n, spec.obs_dim), "actions": (n, spec.action_dim)}
+    for key, shape in expected.items():
+        if arrays[key].shape != shape:
+            raise DatasetError(
+                f"{source}: '{key}' has shape {arrays[key].shape}, but {spec.gym_id} needs {shape}; "
+                f"is this a dataset of another environment? (set `env` to the right one)"
+            )
+    for key in ("rewards", "terminals", "timeouts"):
+        if arrays[key].ndim != 1:
+            raise DatasetError(f"{source}: '{key}' must be one-dimensional, has shape {arrays[key].shape}")
+    for key in ("observations", "actions", "rewards"):
+        bad = ~np.isfinite(arrays[key])
+        if bad.any():
+            row = int(np.argwhere(bad)[0][0])
+            raise DatasetError(f"{source}: '{key}' holds {int(bad.sum())} NaN or inf values (first at row {row})")
+
+
+def qlearning_transitions(arrays: dict[str, np.ndarray]) -> Transitions:
+    """D4RL's qlearning_dataset rule plus next actions (see the module docstring)."""
+    timeouts = arrays["timeouts"].astype(bool)
+    keep = np.flatnonzero(~timeouts[:-1])  # the last row has no successor: an episode boundary
+    observations = arrays["observations"].astype(np.float32)
+    actions = arrays["actions"].astype(np.float32)
+    return Transitions(
+        observations=observations[keep],
+        actions=actions[keep],
+        rewards=arrays["rewards"].astype(np.float32)[keep],
+        next_observations=observations[keep + 1],
+        next_actions=actions[keep + 1],
+        dones=arrays["terminals"].astype(np.float32)[keep],
+    )
+
+
+def episode_returns(arrays: dict[str, np.ndarray]) -> np.ndarray:
+    """Return of every episode in the flat arrays; an episode ends at a terminal, a time-out or the end."""
+    ends = arrays["terminals"].astype(bool) | arrays["timeouts"].astype(bool)
+    ends[-1] = True
+    episode_id = np.concatenate([[0], np.cumsum(ends[:-1])])
+    return np.bincount(episode_id, weights=arrays["rewards"].astype(np.float64))
+
+
+def load_dataset(dataset: str = "", dataset_path: str = "", env: str = "") -> Dataset:
+    """Read, check and convert a dataset named by D4RL name, Minari id ("minari:<id>") or path."""
+    path, spec = resolve_dataset(dataset, dataset_path, env)
+    if path.is_dir():
+        arrays, file_env, returns = read_minari_folder(path)
+    else:
+        arrays, file_env = read_d4rl_file(path)
+        returns = None
+    if spec is None:
+        if not file_env:
+            raise DatasetError(f"{path}: cannot tell the environment; set `env` (one of hopper, halfcheetah, "
+                               f"walker2d)")
+        spec = env_spec(file_env)
+    validate_arrays(arrays, spec, str(path))
+    returns = episode_returns(arrays) if returns is None else returns
+    transitions = qlearning_transitions(arrays)
+    if transitions.size == 0:
+        raise DatasetError(f"{path}: no transitions left after dropping time-out steps")
+    return Dataset(transitions, spec, str(path), returns)
+
+
+class StateNormalizer(NamedTuple):
+    """Per-dimension mean and std of the dataset's states (std + eps, as CORL's ReBRAC)."""
+
+    mean: np.ndarray
+    std: np.ndarray
+
+    @classmethod
+    def fit(cls, observations: np.ndarray, eps: float = 1e-3) -> StateNormalizer:
+        return cls(observations.mean(0).astype(np.float32), (observations.std(0) + eps).astype(np.float32))
+
+    @classmethod
+    def identity(cls, obs_dim: int) -> StateNormalizer:
+        return cls(np.zeros(obs_dim, np.float32), np.ones(obs_dim, np.float32))
+
+    def __call__(self, observations):
+        return (observations - self.mean) / self.std
+
+    def apply(self, transitions: Transitions) -> Transitions:
+        return transitions._replace(
+            observations=self(transitions.observations), next_observations=self(transitions.next_observations)
+        )

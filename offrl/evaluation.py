@@ -1,0 +1,54 @@
+"""Evaluation of all seeds' deterministic policies in Gymnasium, stepped together.
+
+Seeds x episodes environments run side by side; each environment step makes one jitted policy call for the whole
+batch. Episode j of every seed resets with seed `eval_seed + j`, so every seed (and every evaluation) faces the
+same start states, and a vmapped run evaluates seed k exactly as a single run of seed k would.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from offrl.datasets import StateNormalizer
+from offrl.envs import EnvSpec, make_env, normalized_score
+from offrl.seeds import vmap_seeds
+
+
+class Evaluator:
+    def __init__(self, spec: EnvSpec, act: Callable, normalizer: StateNormalizer, num_seeds: int,
+                 episodes: int, eval_seed: int = 0):
+        """`act(policy_params, normalised_obs [E, obs_dim]) -> actions [E, action_dim]` for one seed."""
+        self.spec, self.num_seeds, self.episodes, self.eval_seed = spec, num_seeds, episodes, eval_seed
+        self.envs = [make_env(spec) for _ in range(num_seeds * episodes)]
+        mean, std = jnp.asarray(normalizer.mean), jnp.asarray(normalizer.std)
+        self._act = jax.jit(vmap_seeds(lambda params, obs: act(params, (obs - mean) / std)))
+
+    def returns(self, policy_params) -> np.ndarray:
+        """Undiscounted returns [num_seeds, episodes] of the policies stacked along their first axis."""
+        n = len(self.envs)
+        obs = np.stack([env.reset(seed=self.eval_seed + i % self.episodes)[0] for i, env in enumerate(self.envs)])
+        obs = obs.astype(np.float32)
+        done = np.zeros(n, bool)
+        total = np.zeros(n)
+        while not done.all():
+            actions = np.asarray(self._act(policy_params, obs.reshape(self.num_seeds, self.episodes, -1)))
+            actions = actions.reshape(n, -1)
+            for i in np.flatnonzero(~done):
+                next_obs, reward, terminated, truncated, _ = self.envs[i].step(actions[i])
+                obs[i] = next_obs
+                total[i] += reward
+                done[i] = terminated or truncated
+        return total.reshape(self.num_seeds, self.episodes)
+
+    def __call__(self, policy_params) -> dict[str, np.ndarray]:
+        returns = self.returns(policy_params)
+        scores = normalized_score(self.spec, returns)
+        return {"return": returns.mean(1), "normalized_score": scores.mean(1)}
+
+    def close(self) -> None:
+        for env in self.envs:
+            env.close()

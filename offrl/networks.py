@@ -1,0 +1,114 @@
+"""Actor and critic networks shared by the TD3-family algorithms (ReBRAC, MoReBRAC, TD3+BC, MORE).
+
+Initialisation follows CORL's JAX ReBRAC: hidden kernels uniform in +-1/sqrt(fan_in) (PyTorch's default), hidden
+biases 0.1, output layers uniform in +-1e-3 (actor) or +-3e-3 (critic).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any, NamedTuple
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+
+def pytorch_uniform(key, shape, dtype=jnp.float32):
+    bound = 1.0 / np.sqrt(shape[0])
+    return jax.random.uniform(key, shape, dtype, -bound, bound)
+
+
+def uniform(bound: float):
+    def init(key, shape, dtype=jnp.float32):
+        return jax.random.uniform(key, shape, dtype, -bound, bound)
+
+    return init
+
+
+class MLP(nn.Module):
+    """Dense-ReLU(-LayerNorm) layers, then a linear output layer."""
+
+    hidden_dims: Sequence[int]
+    out_dim: int
+    layer_norm: bool = False
+    out_init_bound: float = 1e-3
+
+    @nn.compact
+    def __call__(self, x):
+        for width in self.hidden_dims:
+            x = nn.Dense(width, kernel_init=pytorch_uniform, bias_init=nn.initializers.constant(0.1))(x)
+            x = nn.relu(x)
+            if self.layer_norm:
+                x = nn.LayerNorm()(x)
+        out = uniform(self.out_init_bound)
+        return nn.Dense(self.out_dim, kernel_init=out, bias_init=out)(x)
+
+
+class DeterministicActor(nn.Module):
+    action_dim: int
+    hidden_dims: Sequence[int] = (256, 256, 256)
+    layer_norm: bool = False
+
+    @nn.compact
+    def __call__(self, obs):
+        return jnp.tanh(MLP(self.hidden_dims, self.action_dim, self.layer_norm, 1e-3)(obs))
+
+
+class Critic(nn.Module):
+    hidden_dims: Sequence[int] = (256, 256, 256)
+    layer_norm: bool = True
+
+    @nn.compact
+    def __call__(self, obs, action):
+        x = jnp.concatenate([obs, action], axis=-1)
+        return MLP(self.hidden_dims, 1, self.layer_norm, 3e-3)(x).squeeze(-1)
+
+
+class CriticEnsemble(nn.Module):
+    """`num_critics` independent critics evaluated in one batched call; output [num_critics, batch]."""
+
+    num_critics: int = 2
+    hidden_dims: Sequence[int] = (256, 256, 256)
+    layer_norm: bool = True
+
+    @nn.compact
+    def __call__(self, obs, action):
+        ensemble = nn.vmap(Critic, variable_axes={"params": 0}, split_rngs={"params": True},
+                           in_axes=None, out_axes=0, axis_size=self.num_critics)
+        return ensemble(self.hidden_dims, self.layer_norm)(obs, action)
+
+
+class Learner(NamedTuple):
+    """A network's parameters, its Polyak-averaged target copy and its optimiser state."""
+
+    params: Any
+    target_params: Any
+    opt_state: Any
+
+    @classmethod
+    def create(cls, params, optimizer: optax.GradientTransformation) -> Learner:
+        return cls(params, params, optimizer.init(params))
+
+    def apply_gradients(self, grads, optimizer: optax.GradientTransformation) -> Learner:
+        updates, opt_state = optimizer.update(grads, self.opt_state, self.params)
+        return self._replace(params=optax.apply_updates(self.params, updates), opt_state=opt_state)
+
+    def update_target(self, tau: float) -> Learner:
+        return self._replace(target_params=optax.incremental_update(self.params, self.target_params, tau))
+
+
+def export_actor(params, obs_mean: np.ndarray, obs_std: np.ndarray, path: Path) -> None:
+    """Write a DeterministicActor (no LayerNorm) as plain numpy for `offrl.collect --policy`."""
+    mlp = params["params"]["MLP_0"]
+    if any(k.startswith("LayerNorm") for k in mlp):
+        raise ValueError("export_actor supports actors without LayerNorm only")
+    dense = sorted(mlp, key=lambda k: int(k.split("_")[1]))
+    arrays = {"obs_mean": np.asarray(obs_mean), "obs_std": np.asarray(obs_std)}
+    for i, name in enumerate(dense):
+        arrays[f"layer_{i}_kernel"] = np.asarray(mlp[name]["kernel"])
+        arrays[f"layer_{i}_bias"] = np.asarray(mlp[name]["bias"])
+    np.savez(path, **arrays)

@@ -1,0 +1,84 @@
+"""Behaviour policies in plain numpy for the dataset collector (no JAX needed to make data).
+
+Three kinds: uniform random actions; a tanh-squashed Gaussian MLP stored as npz (the SAC format: weights in
+(out, in) layout under `latent_pi_0_weight`, ..., `mu_weight`, `log_std_weight`); and this project's own actors,
+which training writes as `actor_seed<k>.npz` (see `offrl.networks.export_actor`).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+SAC_KEYS = ("latent_pi_0_weight", "latent_pi_0_bias", "latent_pi_2_weight", "latent_pi_2_bias",
+            "mu_weight", "mu_bias", "log_std_weight", "log_std_bias")
+
+
+class RandomPolicy:
+    def __init__(self, action_dim: int):
+        self.action_dim = action_dim
+
+    def __call__(self, obs: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        return rng.uniform(-1.0, 1.0, self.action_dim).astype(np.float32)
+
+
+class TanhGaussianPolicy:
+    """SAC's actor: a = tanh(mu + exp(log_std) * eps), or tanh(mu) when deterministic."""
+
+    def __init__(self, weights: dict[str, np.ndarray], deterministic: bool = False):
+        self.w = {k: np.asarray(weights[k], np.float64) for k in SAC_KEYS}
+        self.deterministic = deterministic
+        self.obs_dim = self.w["latent_pi_0_weight"].shape[1]
+        self.action_dim = self.w["mu_weight"].shape[0]
+
+    def __call__(self, obs: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        w = self.w
+        h = np.maximum(w["latent_pi_0_weight"] @ obs + w["latent_pi_0_bias"], 0.0)
+        h = np.maximum(w["latent_pi_2_weight"] @ h + w["latent_pi_2_bias"], 0.0)
+        mu = w["mu_weight"] @ h + w["mu_bias"]
+        if not self.deterministic:
+            log_std = np.clip(w["log_std_weight"] @ h + w["log_std_bias"], -20.0, 2.0)
+            mu = mu + np.exp(log_std) * rng.standard_normal(mu.shape)
+        return np.tanh(mu).astype(np.float32)
+
+
+class ProjectActor:
+    """A deterministic actor exported by this project's training: tanh(MLP((obs - mean) / std))."""
+
+    def __init__(self, weights: dict[str, np.ndarray]):
+        self.mean, self.std = weights["obs_mean"], weights["obs_std"]
+        count = sum(1 for k in weights if k.endswith("_kernel"))
+        self.layers = [(weights[f"layer_{i}_kernel"], weights[f"layer_{i}_bias"]) for i in range(count)]
+        self.obs_dim = self.mean.shape[0]
+        self.action_dim = self.layers[-1][0].shape[1]
+
+    def __call__(self, obs: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        h = (obs - self.mean) / self.std
+        for i, (kernel, bias) in enumerate(self.layers):
+            h = h @ kernel + bias
+            if i < len(self.layers) - 1:
+                h = np.maximum(h, 0.0)
+        return np.tanh(h).astype(np.float32)
+
+
+def load_policy(policy: str, obs_dim: int, action_dim: int):
+    """`random`, a SAC npz file, or a project actor npz; the network must fit the environment."""
+    if policy == "random":
+        return RandomPolicy(action_dim)
+    path = Path(policy)
+    if not path.exists():
+        raise FileNotFoundError(f"policy file {policy!r} not found; use 'random' or a path to an .npz policy")
+    with np.load(path) as data:
+        weights = dict(data)
+    if all(k in weights for k in SAC_KEYS):
+        loaded = TanhGaussianPolicy(weights)
+    elif "obs_mean" in weights and "layer_0_kernel" in weights:
+        loaded = ProjectActor(weights)
+    else:
+        raise ValueError(f"{policy}: neither a SAC policy ({SAC_KEYS[0]}, ...) nor a project actor "
+                         f"(obs_mean, layer_0_kernel, ...); found keys {sorted(weights)}")
+    if (loaded.obs_dim, loaded.action_dim) != (obs_dim, action_dim):
+        raise ValueError(f"{policy}: the policy maps {loaded.obs_dim} observations to {loaded.action_dim} actions, "
+                         f"but the environment has {obs_dim} and {action_dim}")
+    return loaded

@@ -1,0 +1,106 @@
+"""The outer training loop every algorithm shares.
+
+An algorithm gives pure per-seed functions (`init(key)`, `epoch(state, data)`); this module vmaps them over seeds
+(the dataset is an unbatched argument, shared by all seeds), jits one whole epoch, and around it does what happens
+between epochs on the host: NaN checks, logging, evaluation, checkpoints, resuming and the final outputs.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from typing import Any, NamedTuple
+
+import jax
+import numpy as np
+from tqdm.auto import tqdm
+
+from offrl.config import TrainConfig, dataset_label
+from offrl.datasets import Dataset, StateNormalizer, Transitions, load_dataset
+from offrl.evaluation import Evaluator
+from offrl.networks import export_actor
+from offrl.plotting import plot_learning_curve
+from offrl.run_dir import RunDir
+from offrl.seeds import seed_keys, vmap_seeds
+
+
+class Algorithm(NamedTuple):
+    name: str
+    init: Callable[[jax.Array], Any]  # PRNG key -> state of one seed
+    epoch: Callable[[Any, Transitions], tuple[Any, dict]]  # one seed's `updates_per_epoch` updates
+    policy_params: Callable[[Any], Any]  # state -> what `act` needs
+    act: Callable[[Any, jax.Array], jax.Array]  # (policy params, normalised obs [B, d]) -> actions [B, a]
+
+
+class TrainingDiverged(RuntimeError):
+    pass
+
+
+def load_training_data(config: TrainConfig) -> tuple[Dataset, StateNormalizer, Transitions]:
+    """The dataset, its state normaliser and the normalised transitions on the default device."""
+    dataset = load_dataset(config.dataset, config.dataset_path, config.env)
+    obs = dataset.transitions.observations
+    normalizer = StateNormalizer.fit(obs) if config.normalize_states else StateNormalizer.identity(obs.shape[1])
+    data = jax.device_put(normalizer.apply(dataset.transitions))
+    return dataset, normalizer, data
+
+
+def check_schedule(config: TrainConfig) -> None:
+    for name in ("num_seeds", "num_epochs", "updates_per_epoch", "eval_every", "eval_episodes"):
+        if getattr(config, name) < 1:
+            raise ValueError(f"{name} must be at least 1, got {getattr(config, name)}")
+
+
+def train(config: TrainConfig, algorithm: Algorithm, dataset: Dataset, normalizer: StateNormalizer,
+          data: Transitions) -> dict:
+    """Train all seeds, evaluating and checkpointing every `eval_every` epochs; returns the final scores."""
+    check_schedule(config)
+    run = RunDir.create(config, algorithm.name)
+    state = jax.jit(vmap_seeds(algorithm.init))(seed_keys(config))
+    state, start = run.load_checkpoint(state) if config.resume else (state, 0)
+    if config.resume:
+        run.truncate_metrics(start)
+        print(f"resuming {run.path} after epoch {start} of {config.num_epochs}")
+    epoch_fn = jax.jit(vmap_seeds(algorithm.epoch, in_axes=(0, None)), donate_argnums=0)
+    evaluator = Evaluator(dataset.spec, algorithm.act, normalizer, config.num_seeds, config.eval_episodes,
+                          config.eval_seed)
+    last_checkpoint, scores = start, None
+    bar = tqdm(range(start + 1, config.num_epochs + 1), initial=start, total=config.num_epochs,
+               desc=f"{algorithm.name} {dataset_label(config)}")
+    for epoch in bar:
+        tic = time.perf_counter()
+        state, metrics = epoch_fn(state, data)
+        metrics = jax.device_get(metrics)
+        seconds = time.perf_counter() - tic
+        for key, value in metrics.items():
+            bad = ~np.isfinite(value)
+            if bad.any():
+                seeds = (config.seed + np.flatnonzero(bad)).tolist()
+                raise TrainingDiverged(
+                    f"{key} became NaN or inf in epoch {epoch} for seeds {seeds}; stopped. The last good "
+                    f"checkpoint (epoch {last_checkpoint}) stays at {run.checkpoint_path}.")
+        updates = epoch * config.updates_per_epoch
+        run.log({"epoch": epoch, "updates": updates, "updates_per_second": config.updates_per_epoch / seconds,
+                 **metrics})
+        if epoch % config.eval_every == 0 or epoch == config.num_epochs:
+            scores = evaluator(algorithm.policy_params(state))
+            run.log({"epoch": epoch, "updates": updates, **{f"eval/{k}": v for k, v in scores.items()}})
+            run.save_checkpoint(state, epoch)
+            last_checkpoint = epoch
+            bar.set_postfix(score=f"{scores['normalized_score'].mean():.1f}")
+    if scores is None:  # resumed a finished run: evaluate its final state again
+        scores = evaluator(algorithm.policy_params(state))
+    summary = run.write_final_scores(scores, config.num_epochs, config.num_epochs * config.updates_per_epoch)
+    params = algorithm.policy_params(state)
+    for k in range(config.num_seeds):
+        export_actor(jax.tree.map(lambda x, k=k: x[k], params), normalizer.mean, normalizer.std,
+                     run.path / f"actor_seed{config.seed + k}.npz")
+    plot_learning_curve(run.metrics(), run.path / "learning_curve.png",
+                        title=f"{algorithm.name} on {dataset_label(config)} ({config.num_seeds} seeds)")
+    evaluator.close()
+    run.close()
+    score = summary["normalized_score"]
+    print(f"{algorithm.name} {dataset_label(config)}: normalised score {score['mean']:.1f} +/- {score['std']:.1f} "
+          f"over {config.num_seeds} seeds -> {run.path}")
+    summary["run_dir"] = str(run.path)
+    return summary

@@ -1,0 +1,37 @@
+import os
+
+os.environ.setdefault("JAX_PLATFORMS", "cpu")
+os.environ.setdefault("WANDB_MODE", "disabled")
+
+import h5py
+import numpy as np
+import pytest
+
+from offrl.collect import collect
+
+
+def write_d4rl(path, **arrays):
+    """An hdf5 file with the given top-level arrays (and nothing else)."""
+    with h5py.File(path, "w") as f:
+        for key, value in arrays.items():
+            f.create_dataset(key, data=value)
+    return str(path)
+
+
+def hopper_arrays(n: int, dtype=np.float32, seed: int = 0) -> dict:
+    rng = np.random.default_rng(seed)
+    return {
+        "observations": rng.standard_normal((n, 11)).astype(dtype),
+        "actions": rng.uniform(-1, 1, (n, 3)).astype(dtype),
+        "rewards": rng.standard_normal(n).astype(dtype),
+        "terminals": np.zeros(n, bool),
+        "timeouts": np.zeros(n, bool),
+    }
+
+
+@pytest.fixture(scope="session")
+def hopper_random_file(tmp_path_factory):
+    """A small real hopper dataset made by the project's collector."""
+    path = tmp_path_factory.mktemp("data") / "hopper_random.hdf5"
+    collect("hopper", "random", 3000, str(path), seed=0)
+    return str(path)

@@ -1,0 +1,88 @@
+import h5py
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from offrl.collect import collect, main
+from offrl.networks import DeterministicActor, export_actor
+from offrl.policies import SAC_KEYS, TanhGaussianPolicy, load_policy
+
+
+def sac_npz(path, obs_dim=11, act_dim=3, seed=0):
+    rng = np.random.default_rng(seed)
+    shapes = {"latent_pi_0_weight": (256, obs_dim), "latent_pi_0_bias": (256,), "latent_pi_2_weight": (256, 256),
+              "latent_pi_2_bias": (256,), "mu_weight": (act_dim, 256), "mu_bias": (act_dim,),
+              "log_std_weight": (act_dim, 256), "log_std_bias": (act_dim,)}
+    weights = {k: (0.1 * rng.standard_normal(s)).astype(np.float32) for k, s in shapes.items()}
+    np.savez(path, **weights)
+    return str(path), weights
+
+
+def test_collector_writes_a_d4rl_file(tmp_path, capsys):
+    out = tmp_path / "d.hdf5"
+    main(["--env", "hopper", "--policy", "random", "--steps", "500", "--out", str(out), "--workers", "2"])
+    assert "500 steps" in capsys.readouterr().out
+    with h5py.File(out) as f:
+        for key, shape in [("observations", (500, 11)), ("actions", (500, 3)), ("rewards", (500,)),
+                           ("terminals", (500,)), ("timeouts", (500,)), ("next_observations", (500, 11)),
+                           ("infos/qpos", (500, 6)), ("infos/qvel", (500, 6))]:
+            assert f[key].shape == shape, key
+        assert f["metadata/env"][()].decode() == "Hopper-v4"
+        actions, ends = f["actions"][()], f["terminals"][()] | f["timeouts"][()]
+        obs, next_obs = f["observations"][()], f["next_observations"][()]
+    assert np.abs(actions).max() <= 1 and actions.std() > 0.5  # uniform in [-1, 1]
+    # Each worker's share (250 steps) ends its last episode with a time-out.
+    assert ends[249]
+    assert ends[-1]
+    # Within an episode, the next observation is the following row's observation.
+    inside = np.flatnonzero(~ends[:-1])
+    np.testing.assert_allclose(next_obs[inside], obs[inside + 1])
+
+
+def test_collection_is_reproducible(tmp_path):
+    a, b = tmp_path / "a.hdf5", tmp_path / "b.hdf5"
+    collect("walker2d", "random", 300, str(a), seed=3)
+    collect("walker2d", "random", 300, str(b), seed=3)
+    with h5py.File(a) as fa, h5py.File(b) as fb:
+        np.testing.assert_array_equal(fa["observations"][()], fb["observations"][()])
+
+
+def test_sac_npz_policy_follows_the_documented_format(tmp_path):
+    path, w = sac_npz(tmp_path / "p.npz")
+    policy = load_policy(path, 11, 3)
+    obs = np.random.default_rng(1).standard_normal(11)
+    h = np.maximum(w["latent_pi_0_weight"] @ obs + w["latent_pi_0_bias"], 0)
+    h = np.maximum(w["latent_pi_2_weight"] @ h + w["latent_pi_2_bias"], 0)
+    det = TanhGaussianPolicy(w, deterministic=True)
+    np.testing.assert_allclose(det(obs, None), np.tanh(w["mu_weight"] @ h + w["mu_bias"]), rtol=1e-5)
+    rng = np.random.default_rng(0)
+    samples = np.stack([policy(obs, rng) for _ in range(200)])
+    assert samples.std(0).min() > 0  # stochastic by default: behaviour data has action spread
+    with pytest.raises(ValueError, match="the environment has 17 and 6"):
+        load_policy(path, 17, 6)
+
+
+def test_policy_errors(tmp_path):
+    with pytest.raises(FileNotFoundError, match="'random' or a path"):
+        load_policy(str(tmp_path / "none.npz"), 11, 3)
+    np.savez(tmp_path / "odd.npz", w=np.zeros(3))
+    with pytest.raises(ValueError, match="neither a SAC policy"):
+        load_policy(str(tmp_path / "odd.npz"), 11, 3)
+    assert SAC_KEYS[0] == "latent_pi_0_weight"
+
+
+def test_project_actor_round_trip(tmp_path):
+    actor = DeterministicActor(3, (16, 16))
+    params = actor.init(jax.random.PRNGKey(0), jnp.zeros((1, 11)))
+    params = jax.tree.map(lambda x: x * 20.0, params)
+    mean, std = np.arange(11, dtype=np.float32) / 10, np.full(11, 2.0, np.float32)
+    export_actor(params, mean, std, tmp_path / "actor.npz")
+    policy = load_policy(str(tmp_path / "actor.npz"), 11, 3)
+    obs = np.random.default_rng(2).standard_normal((11,)).astype(np.float32)
+    expected = np.asarray(actor.apply(params, (obs - mean) / std))
+    np.testing.assert_allclose(policy(obs, None), expected, rtol=1e-5, atol=1e-6)
+    out = tmp_path / "d.hdf5"
+    collect("hopper", str(tmp_path / "actor.npz"), 50, str(out), noise=0.1)
+    with h5py.File(out) as f:
+        assert f["metadata/noise"][()] == pytest.approx(0.1)

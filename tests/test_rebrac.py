@@ -1,0 +1,174 @@
+"""ReBRAC's losses, target and update schedule against values computed by hand in numpy."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from algorithms.rebrac import ActorCritic, ReBRACConfig, ReBRACParams, make_algorithm, make_epoch
+from offrl.datasets import Transitions
+from offrl.seeds import seed_keys
+
+OBS, ACT = 3, 2
+P = ReBRACParams(hidden_dim=8, num_layers=2, batch_size=16, actor_bc_coef=0.3, critic_bc_coef=0.7, gamma=0.9)
+
+
+def np_mlp(mlp, x, layer_norm):
+    """numpy forward pass of offrl.networks.MLP from its parameter dict."""
+    n = len([k for k in mlp if k.startswith("Dense")])
+    for i in range(n):
+        x = x @ np.asarray(mlp[f"Dense_{i}"]["kernel"], np.float64) + np.asarray(mlp[f"Dense_{i}"]["bias"])
+        if i < n - 1:
+            x = np.maximum(x, 0)
+            if layer_norm:
+                mean, var = x.mean(-1, keepdims=True), x.var(-1, keepdims=True)
+                ln = mlp[f"LayerNorm_{i}"]
+                x = (x - mean) / np.sqrt(var + 1e-6) * np.asarray(ln["scale"]) + np.asarray(ln["bias"])
+    return x
+
+
+def np_actor(params, obs):
+    return np.tanh(np_mlp(params["params"]["MLP_0"], obs, False))
+
+
+def np_critics(params, obs, act):
+    mlp = params["params"]["VmapCritic_0"]["MLP_0"]
+    x = np.concatenate([obs, act], -1)
+    return np.stack([np_mlp(jax.tree.map(lambda a, i=i: a[i], mlp), x, True)[:, 0] for i in range(2)])
+
+
+def fixed_batch(n=16, seed=0):
+    rng = np.random.default_rng(seed)
+    return Transitions(rng.standard_normal((n, OBS)).astype(np.float32),
+                       rng.uniform(-1, 1, (n, ACT)).astype(np.float32),
+                       rng.standard_normal(n).astype(np.float32),
+                       rng.standard_normal((n, OBS)).astype(np.float32),
+                       rng.uniform(-1, 1, (n, ACT)).astype(np.float32),
+                       (rng.random(n) < 0.3).astype(np.float32))
+
+
+@pytest.fixture
+def setup():
+    ac = ActorCritic.create(P, ACT)
+    state = ac.init(jax.random.PRNGKey(0), OBS, ACT)
+    # Make targets differ from the online networks so that a mix-up would show.
+    perturb = lambda t: jax.tree.map(lambda x: x + 0.05, t)
+    state = state._replace(actor=state.actor._replace(target_params=perturb(state.actor.params)),
+                           critic=state.critic._replace(target_params=perturb(state.critic.params)))
+    return ac, state, fixed_batch()
+
+
+def test_init_follows_corl(setup):
+    _, state, _ = setup
+    mlp = state.actor.params["params"]["MLP_0"]
+    np.testing.assert_array_equal(mlp["Dense_0"]["bias"], np.float32(0.1))
+    assert np.abs(mlp["Dense_0"]["kernel"]).max() <= 1 / np.sqrt(OBS)
+    assert np.abs(mlp["Dense_1"]["kernel"]).max() <= 1 / np.sqrt(8)
+    assert np.abs(mlp["Dense_2"]["kernel"]).max() <= 1e-3 and np.abs(mlp["Dense_2"]["bias"]).max() <= 1e-3
+    critic = state.critic.params["params"]["VmapCritic_0"]["MLP_0"]
+    assert np.abs(critic["Dense_2"]["kernel"]).max() <= 3e-3
+    assert not np.allclose(critic["Dense_0"]["kernel"][0], critic["Dense_0"]["kernel"][1])  # independent critics
+
+
+def test_critic_target_and_loss_by_hand(setup):
+    ac, state, b = setup
+    key = jax.random.PRNGKey(7)
+    target = np.asarray(ac.critic_target(state, b, key))
+    noise = np.clip(0.2 * np.asarray(jax.random.normal(key, (16, ACT))), -0.5, 0.5)
+    next_a = np.clip(np_actor(state.actor.target_params, b.next_observations) + noise, -1, 1)
+    next_q = np_critics(state.critic.target_params, b.next_observations, next_a).min(0)
+    penalty = ((next_a - b.next_actions) ** 2).sum(-1)
+    expected = b.rewards + 0.9 * (1 - b.dones) * (next_q - 0.7 * penalty)
+    np.testing.assert_allclose(target, expected, rtol=1e-4, atol=1e-5)
+
+    loss, info = ac.critic_loss(state.critic.params, b, jnp.asarray(expected, jnp.float32))
+    q = np_critics(state.critic.params, b.observations, b.actions)
+    np.testing.assert_allclose(loss, ((q - expected) ** 2).mean(1).sum(), rtol=1e-4)
+    np.testing.assert_allclose(info["q_mean"], q.mean(), rtol=1e-4, atol=1e-6)
+
+
+@pytest.mark.parametrize("normalize_q", [True, False])
+def test_actor_loss_by_hand(setup, normalize_q):
+    _, state, b = setup
+    ac = ActorCritic.create(ReBRACParams(**{**P.__dict__, "normalize_q": normalize_q}), ACT)
+    loss, info = ac.actor_loss(state.actor.params, state.critic.params, b)
+    pi = np_actor(state.actor.params, b.observations)
+    q = np_critics(state.critic.params, b.observations, pi).min(0)
+    lmbda = 1 / np.abs(q).mean() if normalize_q else 1.0
+    expected = np.mean(0.3 * ((pi - b.actions) ** 2).sum(-1) - lmbda * q)
+    np.testing.assert_allclose(loss, expected, rtol=1e-4)
+    np.testing.assert_allclose(info["lambda"], lmbda, rtol=1e-4)
+
+
+def test_lambda_is_not_differentiated(setup):
+    """The gradient of the actor loss is beta1 * dBC - lambda * dQ with lambda held constant."""
+    ac, state, b = setup
+    grads = jax.grad(lambda p: ac.actor_loss(p, state.critic.params, b)[0])(state.actor.params)
+    _, info = ac.actor_loss(state.actor.params, state.critic.params, b)
+    lmbda = float(info["lambda"])
+
+    def fixed_lambda_loss(p):
+        pi = ac.actor.apply(p, b.observations)
+        q = ac.critic.apply(state.critic.params, b.observations, pi).min(0)
+        return jnp.mean(0.3 * jnp.sum((pi - b.actions) ** 2, -1) - lmbda * q)
+
+    expected = jax.grad(fixed_lambda_loss)(state.actor.params)
+    jax.tree.map(lambda g, e: np.testing.assert_allclose(g, e, rtol=1e-4, atol=1e-7), grads, expected)
+
+
+def tree_equal(a, b):
+    return all(jax.tree.leaves(jax.tree.map(lambda x, y: bool(jnp.array_equal(x, y)), a, b)))
+
+
+def test_update_schedule_actor_and_targets_every_second_update(setup):
+    ac, state, _ = setup
+    batches = jax.tree.map(lambda *x: jnp.stack(x), fixed_batch(seed=1), fixed_batch(seed=2))
+    key, k0, k1 = jax.random.split(state.key, 3)
+    # By hand: critic, actor, targets on the first batch, then a critic-only update on the second.
+    s = state._replace(key=key)
+    s, _ = ac.update_critic(s, jax.tree.map(lambda x: x[0], batches), k0)
+    after_first_critic = s
+    s, _ = ac.update_actor(s, jax.tree.map(lambda x: x[0], batches))
+    after_actor = s
+    s, _ = ac.update_critic(s, jax.tree.map(lambda x: x[1], batches), k1)
+    got, _ = ac.update_group(state, batches)
+    assert tree_equal(got.critic.params, s.critic.params) and tree_equal(got.actor.params, s.actor.params)
+    # The critic-only update leaves actor and both targets alone; the full one moves all of them.
+    assert tree_equal(s.actor, after_actor.actor) and tree_equal(s.critic.target_params,
+                                                                  after_actor.critic.target_params)
+    assert not tree_equal(after_actor.actor.params, state.actor.params)
+    assert not tree_equal(after_actor.actor.target_params, state.actor.target_params)
+    assert not tree_equal(after_actor.critic.target_params, after_first_critic.critic.target_params)
+    # Polyak: target' = tau * online + (1 - tau) * target.
+    expected = jax.tree.map(lambda p, t: P.tau * p + (1 - P.tau) * t, after_first_critic.critic.params,
+                            state.critic.target_params)
+    jax.tree.map(lambda a, e: np.testing.assert_allclose(a, e, rtol=1e-6), after_actor.critic.target_params,
+                 expected)
+
+
+def test_epoch_counts_updates(setup):
+    """An epoch of 6 updates makes 3 actor updates: the actor's Adam count says so."""
+    ac, state, _ = setup
+    data = jax.device_put(fixed_batch(64, seed=3))
+    new_state, info = jax.jit(make_epoch(ac, 6))(state, data)
+    assert int(new_state.actor.opt_state[0].count) == 3 and int(new_state.critic.opt_state[0].count) == 6
+    assert set(info) >= {"critic_loss", "actor_loss", "q_mean", "bc_mse", "lambda"}
+    with pytest.raises(ValueError, match="multiple of rebrac.policy_freq"):
+        make_epoch(ac, 5)
+
+
+def test_vmapped_seed_equals_single_run():
+    data = jax.device_put(fixed_batch(256, seed=4))
+    outcomes = {}
+    for seed, num_seeds in [(0, 3), (1, 1)]:
+        config = ReBRACConfig(seed=seed, num_seeds=num_seeds, updates_per_epoch=4, rebrac=P)
+        algo = make_algorithm(config, OBS, ACT)
+        state = jax.jit(jax.vmap(algo.init))(seed_keys(config))
+        epoch = jax.jit(jax.vmap(algo.epoch, in_axes=(0, None)))
+        for _ in range(3):
+            state, info = epoch(state, data)
+        outcomes[num_seeds] = (state, info)
+    vmapped, single = outcomes[3], outcomes[1]
+    jax.tree.map(lambda v, s: np.testing.assert_allclose(v[1], s[0], rtol=2e-5, atol=1e-6), vmapped, single)
+    # and the seeds really differ from each other
+    assert not np.allclose(vmapped[1]["critic_loss"][0], vmapped[1]["critic_loss"][1])
