@@ -3,9 +3,9 @@
 dataset_path: data/hopper_random_demo.hdf5
 env: hopper
 run_name: demo
-num_epochs: 10
-updates_per_epoch: 300
-eval_every: 2
+num_epochs: 20
+updates_per_epoch: 500
+eval_every: 4
 eval_episodes: 5
 wandb_mode: offline
 
