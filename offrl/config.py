@@ -65,7 +65,7 @@ def _pop_flag(argv: list[str], flag: str) -> str:
     return ""
 
 
-def select_fields(raw: dict, config_class: type, section: str, source: str) -> dict:
+def select_fields(raw: dict, config_class: type, sections: tuple[str, ...], source: str) -> dict:
     """The part of a config mapping that `config_class` reads; unknown keys raise a ConfigError."""
     if not isinstance(raw, dict):
         raise ConfigError(f"{source}: expected a mapping of config fields, got {type(raw).__name__}")
@@ -74,11 +74,13 @@ def select_fields(raw: dict, config_class: type, section: str, source: str) -> d
     if unknown:
         raise ConfigError(f"{source}: unknown config keys {unknown}; allowed: {sorted(fields)} and the "
                           f"algorithm sections {list(ALGORITHM_SECTIONS)}")
-    return {k: v for k, v in raw.items() if k in fields and (k == section or k not in ALGORITHM_SECTIONS)}
+    return {k: v for k, v in raw.items() if k in fields and (k in sections or k not in ALGORITHM_SECTIONS)}
 
 
-def load_config(config_class: type[C], section: str, argv: list[str] | None = None) -> C:
-    """Build `config_class` from `--config FILE` (or `--resume DIR`'s saved config) and command-line overrides."""
+def load_config(config_class: type[C], sections: str | tuple[str, ...], argv: list[str] | None = None) -> C:
+    """Build `config_class` from `--config FILE` (or `--resume DIR`'s saved config) and command-line overrides,
+    reading the shared fields and the named algorithm sections."""
+    sections = (sections,) if isinstance(sections, str) else tuple(sections)
     argv = list(sys.argv[1:] if argv is None else argv)
     path = _pop_flag(argv, "--config")
     resume = _pop_flag(argv, "--resume")
@@ -92,7 +94,7 @@ def load_config(config_class: type[C], section: str, argv: list[str] | None = No
             raise ConfigError(f"config file {path!r} not found")
         with open(path) as f:
             raw = yaml.safe_load(f) or {}
-    selected = select_fields(raw, config_class, section, path or "defaults")
+    selected = select_fields(raw, config_class, sections, path or "defaults")
     with tempfile.NamedTemporaryFile("w", suffix=".yaml", delete=False) as f:
         yaml.safe_dump(selected, f)
     try:

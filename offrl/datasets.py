@@ -103,6 +103,8 @@ def read_d4rl_file(path: Path) -> tuple[dict[str, np.ndarray], str]:
                     f"(found {sorted(f.keys())})"
                 )
             arrays = {k: np.asarray(f[k][()]) for k in REQUIRED_KEYS}
+            if "next_observations" in f:
+                arrays["next_observations"] = np.asarray(f["next_observations"][()])
             env = f["metadata/env"][()] if "metadata/env" in f else b""
     except OSError as error:
         raise DatasetError(f"{path}: not a readable hdf5 file ({error})") from error
@@ -163,6 +165,8 @@ def validate_arrays(arrays: dict[str, np.ndarray], spec: EnvSpec, source: str) -
         if len(value) != n:
             raise DatasetError(f"{source}: '{key}' has {len(value)} rows but 'observations' has {n}")
     expected = {"observations": (n, spec.obs_dim), "actions": (n, spec.action_dim)}
+    if "next_observations" in arrays:
+        expected["next_observations"] = (n, spec.obs_dim)
     for key, shape in expected.items():
         if arrays[key].shape != shape:
             raise DatasetError(
@@ -172,7 +176,9 @@ def validate_arrays(arrays: dict[str, np.ndarray], spec: EnvSpec, source: str) -
     for key in ("rewards", "terminals", "timeouts"):
         if arrays[key].ndim != 1:
             raise DatasetError(f"{source}: '{key}' must be one-dimensional, has shape {arrays[key].shape}")
-    for key in ("observations", "actions", "rewards"):
+    for key in ("observations", "actions", "rewards", "next_observations"):
+        if key not in arrays:
+            continue
         bad = ~np.isfinite(arrays[key])
         if bad.any():
             row = int(np.argwhere(bad)[0][0])
@@ -203,8 +209,8 @@ def episode_returns(arrays: dict[str, np.ndarray]) -> np.ndarray:
     return np.bincount(episode_id, weights=arrays["rewards"].astype(np.float64))
 
 
-def load_dataset(dataset: str = "", dataset_path: str = "", env: str = "") -> Dataset:
-    """Read, check and convert a dataset named by D4RL name, Minari id ("minari:<id>") or path."""
+def load_arrays(dataset: str = "", dataset_path: str = "", env: str = "") -> tuple[dict, EnvSpec, str, np.ndarray]:
+    """The checked flat D4RL arrays of a dataset, its environment, its source and its episode returns."""
     path, spec = resolve_dataset(dataset, dataset_path, env)
     if path.is_dir():
         arrays, file_env, returns = read_minari_folder(path)
@@ -218,10 +224,16 @@ def load_dataset(dataset: str = "", dataset_path: str = "", env: str = "") -> Da
         spec = env_spec(file_env)
     validate_arrays(arrays, spec, str(path))
     returns = episode_returns(arrays) if returns is None else returns
+    return arrays, spec, str(path), returns
+
+
+def load_dataset(dataset: str = "", dataset_path: str = "", env: str = "") -> Dataset:
+    """Read, check and convert a dataset named by D4RL name, Minari id ("minari:<id>") or path."""
+    arrays, spec, source, returns = load_arrays(dataset, dataset_path, env)
     transitions = qlearning_transitions(arrays)
     if transitions.size == 0:
-        raise DatasetError(f"{path}: no transitions left after dropping time-out steps")
-    return Dataset(transitions, spec, str(path), returns)
+        raise DatasetError(f"{source}: no transitions left after dropping time-out steps")
+    return Dataset(transitions, spec, source, returns)
 
 
 class StateNormalizer(NamedTuple):

@@ -62,3 +62,22 @@ def make_env(spec: EnvSpec):
         warnings.simplefilter("ignore")
         return gym.make(spec.gym_id)
 
+
+
+def terminated(spec: EnvSpec, next_obs):
+    """Gymnasium v4's termination rule on raw observations (works on numpy and JAX arrays, batched).
+
+    Hopper: unhealthy when |obs[1:]| >= 100, height obs[0] <= 0.7 or |angle obs[1]| >= 0.2. Walker2d: height
+    outside (0.8, 2.0) or angle outside (-1, 1). HalfCheetah never terminates. Non-finite states terminate.
+    """
+    import jax.numpy as jnp
+
+    finite = jnp.all(jnp.isfinite(next_obs), axis=-1)
+    height, angle = next_obs[..., 0], next_obs[..., 1]
+    if spec.name == "hopper":
+        healthy = (jnp.all(jnp.abs(next_obs[..., 1:]) < 100.0, axis=-1) & (height > 0.7) & (jnp.abs(angle) < 0.2))
+    elif spec.name == "walker2d":
+        healthy = (height > 0.8) & (height < 2.0) & (angle > -1.0) & (angle < 1.0)
+    else:
+        healthy = jnp.ones(next_obs.shape[:-1], bool)
+    return ~(finite & healthy)

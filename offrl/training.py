@@ -7,6 +7,7 @@ between epochs on the host: NaN checks, logging, evaluation, checkpoints, resumi
 
 from __future__ import annotations
 
+import json
 import time
 from collections.abc import Callable
 from typing import Any, NamedTuple
@@ -30,6 +31,8 @@ class Algorithm(NamedTuple):
     epoch: Callable[[Any, Transitions], tuple[Any, dict]]  # one seed's `updates_per_epoch` updates
     policy_params: Callable[[Any], Any]  # state -> what `act` needs
     act: Callable[[Any, jax.Array], jax.Array]  # (policy params, normalised obs [B, d]) -> actions [B, a]
+    warmup_epoch: Callable | None = None  # used instead of `epoch` for the first `warmup_epochs` epochs
+    warmup_epochs: int = 0
 
 
 class TrainingDiverged(RuntimeError):
@@ -52,8 +55,11 @@ def check_schedule(config: TrainConfig) -> None:
 
 
 def train(config: TrainConfig, algorithm: Algorithm, dataset: Dataset, normalizer: StateNormalizer,
-          data: Transitions) -> dict:
-    """Train all seeds, evaluating and checkpointing every `eval_every` epochs; returns the final scores."""
+          data: Any, extra_outputs: dict | None = None) -> dict:
+    """Train all seeds, evaluating and checkpointing every `eval_every` epochs; returns the final scores.
+
+    `data` is whatever the algorithm's epoch reads (a pytree, shared by all seeds); `extra_outputs` are written
+    to the run folder's `extra.json` (world-model reports, calibrated thresholds)."""
     check_schedule(config)
     run = RunDir.create(config, algorithm.name)
     state = jax.jit(vmap_seeds(algorithm.init))(seed_keys(config))
@@ -61,7 +67,11 @@ def train(config: TrainConfig, algorithm: Algorithm, dataset: Dataset, normalize
     if config.resume:
         run.truncate_metrics(start)
         print(f"resuming {run.path} after epoch {start} of {config.num_epochs}")
-    epoch_fn = jax.jit(vmap_seeds(algorithm.epoch, in_axes=(0, None)), donate_argnums=0)
+    epoch_fns = {False: jax.jit(vmap_seeds(algorithm.epoch, in_axes=(0, None)), donate_argnums=0)}
+    if algorithm.warmup_epochs:
+        epoch_fns[True] = jax.jit(vmap_seeds(algorithm.warmup_epoch, in_axes=(0, None)), donate_argnums=0)
+    if extra_outputs:
+        (run.path / "extra.json").write_text(json.dumps(extra_outputs, indent=2))
     evaluator = Evaluator(dataset.spec, algorithm.act, normalizer, config.num_seeds, config.eval_episodes,
                           config.eval_seed)
     last_checkpoint, scores = start, None
@@ -69,7 +79,7 @@ def train(config: TrainConfig, algorithm: Algorithm, dataset: Dataset, normalize
                desc=f"{algorithm.name} {dataset_label(config)}")
     for epoch in bar:
         tic = time.perf_counter()
-        state, metrics = epoch_fn(state, data)
+        state, metrics = epoch_fns[epoch <= algorithm.warmup_epochs](state, data)
         metrics = jax.device_get(metrics)
         seconds = time.perf_counter() - tic
         for key, value in metrics.items():

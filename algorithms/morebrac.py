@@ -1,0 +1,246 @@
+"""MoReBRAC: ReBRAC trained on real offline data plus vetted synthetic transitions from a frozen world model.
+
+    python algorithms/morebrac.py --config configs/walker2d_medium.yaml [--morebrac.use_prb false]
+
+Stage 1 trains (or reuses from its cache) the world model of the config's `world_model` section
+(`world_model/train.py`). Stage 2 is this script: ReBRAC's actor-critic (imported from `algorithms/rebrac.py`,
+with the same per-dataset betas) learns from a replay buffer of three parts,
+
+    offline    the dataset
+    synthetic  a FIFO ring of vetted synthetic transitions
+    salient    a FIFO ring of the salient synthetic transitions: those whose reward lies in the top or bottom
+               `salient_quantile` of the rewards accepted in their own synthesis round (the prioritised part)
+
+For the first W = `warmup_updates` updates batches are offline only; after that every batch holds exact counts of
+offline / synthetic / salient rows (60 / 30 / 10 % by default) and a synthesis round runs every N =
+`synth_every` updates inside the same jitted scan as the updates: `rollouts` rollouts of `rollout_length` steps of
+the current actor, vetted by `world_model.rollouts`. Seeds are vmapped as in ReBRAC.
+
+Ablations (the paper's table, one flag each): `use_vae` (manifold filter, truncation and with them the penalty),
+`use_mc_dropout`, `use_sensitivity`, `use_reward_penalty`, `use_prb` (false: synthetic data in one uniform buffer,
+batches 60 % offline / 40 % synthetic), `hybrid_sampling` (false: no warm-up, batches uniform over offline and
+synthetic rows together).
+"""
+
+from dataclasses import dataclass, field
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from algorithms.rebrac import ActorCritic, ReBRACParams, ReBRACState, make_epoch
+from offrl.config import TrainConfig, load_config
+from offrl.datasets import Transitions
+from offrl.replay import RingBuffer, sample_uniform
+from offrl.training import Algorithm, load_training_data, train
+from world_model.model import WorldModel
+from world_model.rollouts import PolicyView, VettingSwitches, calibration_statistics, synthesize
+from world_model.sequences import Trajectories
+from world_model.train import WorldModelConfig, load_trajectories, make_trajectories, world_model_for
+from world_model.vetting import Thresholds, calibrate
+
+
+@dataclass
+class MoReBRACParams:
+    warmup_updates: int = 100_000  # W: offline-only updates first (a multiple of updates_per_epoch)
+    synth_every: int = 1000  # N: updates between synthesis rounds
+    rollouts: int = 10_000  # B: rollouts per synthesis round
+    rollout_length: int = 5  # H
+    exploration_noise: float = 0.1  # std of Gaussian noise on the policy's rollout actions
+    synthetic_capacity: int = 1_000_000
+    salient_capacity: int = 100_000
+    salient_quantile: float = 0.1  # top and bottom 10 % of a round's accepted rewards are salient
+    offline_fraction: float = 0.6
+    synthetic_fraction: float = 0.3
+    salient_fraction: float = 0.1
+    E_t: str = "q0.95"  # manifold threshold on p(s, a): a number or a quantile over real pairs
+    E_max: str = "q0.99"  # truncation threshold
+    S_t: str = "q0.95"  # sensitivity threshold (variance of next-state predictions)
+    D_t: str = "q0.95"  # MC-dropout threshold (std of next-state predictions)
+    l_p: str = "q0.5"  # penalty onset
+    K_pen: float = 1.0  # K: penalty strength
+    perturbations: int = 10
+    perturbation_sigma: float = 0.01
+    mc_passes: int = 3
+    calibration_windows: int = 10_000
+    use_vae: bool = True
+    use_mc_dropout: bool = True
+    use_sensitivity: bool = True
+    use_reward_penalty: bool = True
+    use_prb: bool = True
+    hybrid_sampling: bool = True
+
+
+@dataclass
+class MoReBRACConfig(TrainConfig):
+    rebrac: ReBRACParams = field(default_factory=ReBRACParams)
+    morebrac: MoReBRACParams = field(default_factory=MoReBRACParams)
+    world_model: WorldModelConfig = field(default_factory=WorldModelConfig)
+
+
+class MoReBRACData(NamedTuple):
+    """Everything the jitted epoch reads, passed as one unbatched argument shared by all seeds."""
+
+    offline: Transitions  # policy-normalised, as ReBRAC's
+    trajectories: Trajectories  # the same dataset in the world model's normalisation, for rollout starts
+    world_model: WorldModel
+
+
+class MoReBRACState(NamedTuple):
+    agent: ReBRACState
+    synthetic: RingBuffer
+    salient: RingBuffer
+
+
+def batch_counts(p: MoReBRACParams, batch_size: int) -> tuple[int, int, int]:
+    """Exact (offline, synthetic, salient) rows per batch; without the PRB its share goes to synthetic."""
+    synthetic = round(batch_size * (p.synthetic_fraction + (0.0 if p.use_prb else p.salient_fraction)))
+    salient = round(batch_size * p.salient_fraction) if p.use_prb else 0
+    return batch_size - synthetic - salient, synthetic, salient
+
+
+def sample_or_offline(key, buffer: RingBuffer, data: Transitions, shape) -> Transitions:
+    """Rows of `buffer`, or offline rows while it is still empty (its share of the batch must hold data)."""
+    k_buf, k_off = jax.random.split(key)
+    from_buffer, from_data = buffer.sample(k_buf, shape), sample_uniform(k_off, data, shape)
+    return jax.tree.map(lambda b, d: jnp.where(buffer.fill > 0, b, d), from_buffer, from_data)
+
+
+def hybrid_batches(key, data: Transitions, state: MoReBRACState, p: MoReBRACParams, groups: int,
+                   batch_size: int) -> Transitions:
+    """[groups, batch] transitions with the configured composition (see the module docstring)."""
+    n_off, n_syn, n_sal = batch_counts(p, batch_size)
+    k_off, k_syn, k_sal = jax.random.split(key, 3)
+    parts = [sample_uniform(k_off, data, (groups, n_off)),
+             sample_or_offline(k_syn, state.synthetic, data, (groups, n_syn))]
+    if n_sal:
+        parts.append(sample_or_offline(k_sal, state.salient, data, (groups, n_sal)))
+    return jax.tree.map(lambda *x: jnp.concatenate(x, axis=1), *parts)
+
+
+def uniform_batches(key, data: Transitions, state: MoReBRACState, groups: int, batch_size: int) -> Transitions:
+    """[groups, batch] transitions uniform over offline and synthetic rows together (no hybrid sampling)."""
+    n_off = data.rewards.shape[0]
+    u = jax.random.randint(key, (groups, batch_size), 0, n_off + state.synthetic.fill)
+    off = jax.tree.map(lambda x: x[jnp.minimum(u, n_off - 1)], data)
+    syn = jax.tree.map(lambda x: x[jnp.clip(u - n_off, 0, state.synthetic.capacity - 1)], state.synthetic.data)
+    return jax.tree.map(lambda a, b: jnp.where((u < n_off).reshape(u.shape + (1,) * (a.ndim - 2)), a, b), off, syn)
+
+
+def salient_mask(rewards: jax.Array, accepted: jax.Array, quantile: float) -> jax.Array:
+    """Accepted transitions whose reward is in the top or bottom `quantile` of this round's accepted rewards."""
+    masked = jnp.where(accepted, rewards, jnp.nan)
+    high, low = jnp.nanquantile(masked, 1.0 - quantile), jnp.nanquantile(masked, quantile)
+    return accepted & ((rewards >= high) | (rewards <= low))
+
+
+def make_morebrac(config: MoReBRACConfig, obs_dim: int, action_dim: int, wm_spec, env, thresholds: Thresholds,
+                  policy_mean, policy_std) -> Algorithm:
+    p, r = config.morebrac, config.rebrac
+    ac = ActorCritic.create(r, action_dim)
+    switches = VettingSwitches(p.use_vae, p.use_sensitivity, p.use_mc_dropout, p.use_vae and p.use_reward_penalty,
+                               p.perturbations, p.perturbation_sigma, p.mc_passes, p.K_pen)
+    policy = PolicyView(ac.actor.apply, jnp.asarray(policy_mean), jnp.asarray(policy_std))
+    if config.updates_per_epoch % p.synth_every:
+        raise ValueError(f"updates_per_epoch ({config.updates_per_epoch}) must be a multiple of "
+                         f"morebrac.synth_every ({p.synth_every})")
+    if p.synth_every % r.policy_freq:
+        raise ValueError(f"morebrac.synth_every ({p.synth_every}) must be a multiple of rebrac.policy_freq")
+    if p.warmup_updates % config.updates_per_epoch:
+        raise ValueError(f"morebrac.warmup_updates ({p.warmup_updates}) must be a multiple of updates_per_epoch "
+                         f"({config.updates_per_epoch}): warm-up epochs and hybrid epochs are separate programs")
+    offline_epoch = make_epoch(ac, config.updates_per_epoch, config.scan_unroll)
+
+    def init(key):
+        return MoReBRACState(ac.init(key, obs_dim, action_dim),
+                             RingBuffer.empty(p.synthetic_capacity, obs_dim, action_dim),
+                             RingBuffer.empty(p.salient_capacity, obs_dim, action_dim))
+
+    def warmup_epoch(state: MoReBRACState, data: MoReBRACData):
+        agent, info = offline_epoch(state.agent, data.offline)
+        return state._replace(agent=agent), info
+
+    def synthesis_round(state: MoReBRACState, data: MoReBRACData, key):
+        batch = synthesize(wm_spec, data.world_model, env, data.trajectories, policy, state.agent.actor.params, key,
+                           thresholds, switches, p.rollouts, p.rollout_length, p.exploration_noise)
+        synthetic = state.synthetic.add(batch.transitions, batch.valid)
+        salient = state.salient
+        if p.use_prb and p.hybrid_sampling:
+            salient = salient.add(batch.transitions,
+                                  salient_mask(batch.transitions.rewards, batch.valid, p.salient_quantile))
+        return state._replace(synthetic=synthetic, salient=salient), batch.stats
+
+    def hybrid_epoch(state: MoReBRACState, data: MoReBRACData):
+        groups = p.synth_every // r.policy_freq
+
+        def chunk(state, _):
+            agent = state.agent
+            key, k_synth, k_batch = jax.random.split(agent.key, 3)
+            state, stats = synthesis_round(state._replace(agent=agent._replace(key=key)), data, k_synth)
+            if p.hybrid_sampling:
+                batches = hybrid_batches(k_batch, data.offline, state, p, groups * r.policy_freq, r.batch_size)
+            else:
+                batches = uniform_batches(k_batch, data.offline, state, groups * r.policy_freq, r.batch_size)
+            batches = jax.tree.map(lambda x: x.reshape(groups, r.policy_freq, *x.shape[1:]), batches)
+            agent, info = jax.lax.scan(ac.update_group, state.agent, batches, unroll=config.scan_unroll)
+            return state._replace(agent=agent), (jax.tree.map(jnp.mean, info), stats)
+
+        state, (info, stats) = jax.lax.scan(chunk, state, length=config.updates_per_epoch // p.synth_every)
+        totals = jax.tree.map(jnp.sum, stats)
+        candidates = jnp.maximum(totals["candidates"], 1)
+        accepted = jnp.maximum(totals["accepted"], 1)
+        metrics = {
+            **jax.tree.map(jnp.mean, info),
+            "synth/acceptance_rate": totals["accepted"] / candidates,
+            "synth/manifold_pass_rate": totals["pass_manifold"] / candidates,
+            "synth/sensitivity_pass_rate": totals["pass_sensitivity"] / candidates,
+            "synth/mc_dropout_pass_rate": totals["pass_mc"] / candidates,
+            "synth/truncation_rate": totals["truncated"] / candidates,
+            "synth/mean_penalty_factor": totals["penalty_sum"] / accepted,
+            "synth/mean_neg_elbo_accepted": totals["p_sum"] / accepted,
+            "synth/candidates": totals["candidates"].astype(jnp.float32),
+            "synth/synthetic_fill": state.synthetic.fill.astype(jnp.float32),
+            "synth/salient_fill": state.salient.fill.astype(jnp.float32),
+        }
+        return state, metrics
+
+    warmup_epochs = p.warmup_updates // config.updates_per_epoch if p.hybrid_sampling else 0
+    return Algorithm(name="morebrac", init=init, epoch=hybrid_epoch,
+                     policy_params=lambda state: state.agent.actor.params, act=ac.actor.apply,
+                     warmup_epoch=warmup_epoch, warmup_epochs=warmup_epochs)
+
+
+def calibrate_thresholds(p: MoReBRACParams, wm_spec, wm, traj, seed: int) -> tuple[Thresholds, dict]:
+    """Resolve quantile thresholds on real windows of the training dataset and say what they became."""
+    switches = VettingSwitches(True, True, True, True, p.perturbations, p.perturbation_sigma, p.mc_passes, p.K_pen)
+    stats = jax.jit(lambda k: calibration_statistics(wm_spec, wm, traj, k, switches, p.calibration_windows))(
+        jax.random.PRNGKey(seed))
+    stats = jax.device_get(stats)
+    thresholds = Thresholds(calibrate(p.E_t, stats["p"]), calibrate(p.E_max, stats["p"]),
+                            calibrate(p.S_t, stats["sensitivity"]), calibrate(p.D_t, stats["mc_std"]),
+                            calibrate(p.l_p, stats["p"]))
+    summary = {k: float(v) for k, v in thresholds._asdict().items()}
+    print("vetting thresholds: " + ", ".join(f"{k} = {v:.4g} ({getattr(p, k)})" for k, v in summary.items()))
+    return thresholds, summary
+
+
+def main(argv=None) -> dict:
+    config = load_config(MoReBRACConfig, ("rebrac", "morebrac", "world_model"), argv)
+    wm, wm_spec, report, folder = world_model_for(config, config.world_model)
+    print(f"world model R^2 per horizon step: states {np.round(report['r2_state'], 3).tolist()}, "
+          f"rewards {np.round(report['r2_reward'], 3).tolist()} ({folder})")
+    dataset, normalizer, offline = load_training_data(config)
+    arrays, _, _ = load_trajectories([(config.dataset, config.dataset_path)], config.env)
+    traj = make_trajectories(arrays, np.asarray(wm.state_mean), np.asarray(wm.state_std))
+    thresholds, summary = calibrate_thresholds(config.morebrac, wm_spec, wm, traj, config.seed)
+    algorithm = make_morebrac(config, dataset.spec.obs_dim, dataset.spec.action_dim, wm_spec, dataset.spec,
+                              thresholds, normalizer.mean, normalizer.std)
+    data = MoReBRACData(offline, traj, wm)
+    extra = {"world_model": {"folder": str(folder), "r2_state": report["r2_state"],
+                             "r2_reward": report["r2_reward"]}, "thresholds": summary}
+    return train(config, algorithm, dataset, normalizer, data, extra_outputs=extra)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,127 @@
+"""The simulator: an LSTM history encoder followed by a GRU refinement module (MoReBRAC's stage 1).
+
+One step maps a window of the previous n normalised states with their actions (the last one the current action
+a_t) to the next state, as a normalised delta, and the reward:
+
+    enc_t          = LSTM_10 layers x 128 ([s, a, pad]_{t-n+1..t})[last]          history encoder
+    coarse_t       = W enc_t                                                     its own (delta, reward) guess
+    h_t            = GRU_512(h_{t-1}, [dropout(enc_t), coarse_t])                 refinement, state carried
+    (delta, r)_t   = coarse_t + MLP_dropout(h_t)                                  across the horizon's steps
+
+Dropout sits on the encoder's output and inside the refinement head, so MC-dropout passes reuse one LSTM pass.
+The encoder is split into the first n - 1 window positions (`prefix`) and the last one (`last`), so perturbing
+only the current state and action (the sensitivity check) re-runs 10 LSTM cells instead of 100. The GRU state
+starts at zero at the first step of every training window and of every synthetic rollout, and is carried across
+the horizon's autoregressive steps.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+
+@dataclass(frozen=True)
+class DynamicsSpec:
+    obs_dim: int
+    action_dim: int
+    history: int = 10  # n: window of previous states
+    lstm_layers: int = 10
+    lstm_hidden: int = 128
+    gru_hidden: int = 512
+    dropout: float = 0.1
+
+
+class Prediction(NamedTuple):
+    delta: jax.Array  # [B, obs_dim], normalised state delta (see DeltaStats)
+    reward: jax.Array  # [B], normalised reward
+    hidden: jax.Array  # [B, gru_hidden], the GRU state to carry to the next step
+
+
+class Dynamics(nn.Module):
+    spec: DynamicsSpec
+
+    def setup(self):
+        s = self.spec
+        self.cells = [nn.OptimizedLSTMCell(s.lstm_hidden, name=f"lstm_{i}") for i in range(s.lstm_layers)]
+        self.coarse = nn.Dense(s.obs_dim + 1)
+        self.gru = nn.GRUCell(s.gru_hidden)
+        self.head_in = nn.Dense(s.gru_hidden)
+        self.head_out = nn.Dense(s.obs_dim + 1, kernel_init=nn.initializers.zeros)
+        self.drop = nn.Dropout(s.dropout)
+
+    def _zero_carries(self, batch_shape):
+        zeros = jnp.zeros((*batch_shape, self.spec.lstm_hidden))
+        return [(zeros, zeros) for _ in self.cells]
+
+    def _advance(self, carries, x):
+        """Feed one window position through all LSTM layers."""
+        new = []
+        for cell, carry in zip(self.cells, carries):
+            carry, x = cell(carry, x)
+            new.append(carry)
+        return new, x
+
+    def prefix(self, states, actions, pad):
+        """LSTM carries of every layer after the first n - 1 positions of the windows [B, n, ...]."""
+        x = jnp.concatenate([states, actions, pad[..., None]], -1)
+        carries = self._zero_carries(x.shape[:-2])
+        for i in range(x.shape[-2] - 1):
+            carries, _ = self._advance(carries, x[..., i, :])
+        return carries
+
+    def last(self, carries, state, action, pad):
+        """The encoding after the final window position (the current state and action)."""
+        _, out = self._advance(carries, jnp.concatenate([state, action, pad[..., None]], -1))
+        return out
+
+    def refine(self, hidden, enc, deterministic: bool = True) -> Prediction:
+        coarse = self.coarse(enc)
+        hidden, _ = self.gru(hidden, jnp.concatenate([self.drop(enc, deterministic=deterministic), coarse], -1))
+        h = self.drop(nn.relu(self.head_in(hidden)), deterministic=deterministic)
+        out = coarse + self.head_out(h)
+        return Prediction(out[..., :-1], out[..., -1], hidden)
+
+    def __call__(self, states, actions, pad, hidden, deterministic: bool = True) -> Prediction:
+        carries = self.prefix(states, actions, pad)
+        enc = self.last(carries, states[..., -1, :], actions[..., -1, :], pad[..., -1])
+        return self.refine(hidden, enc, deterministic)
+
+
+class DeltaStats(NamedTuple):
+    """Normalisation of the targets: state deltas (in normalised-state units) and rewards."""
+
+    delta_mean: jax.Array
+    delta_std: jax.Array
+    reward_mean: jax.Array
+    reward_std: jax.Array
+
+
+def zero_hidden(spec: DynamicsSpec, batch_shape) -> jax.Array:
+    return jnp.zeros((*batch_shape, spec.gru_hidden))
+
+
+def decode(stats: DeltaStats, state, pred: Prediction):
+    """Normalised next state and raw-scale reward from a prediction."""
+    next_state = state + pred.delta * stats.delta_std + stats.delta_mean
+    return next_state, pred.reward * stats.reward_std + stats.reward_mean
+
+
+def shift_window(states, actions, pad, next_state, next_action):
+    """Slide a window one step: drop the oldest position, append (next_state, next_action) as real."""
+    states = jnp.concatenate([states[..., 1:, :], next_state[..., None, :]], -2)
+    actions = jnp.concatenate([actions[..., 1:, :], next_action[..., None, :]], -2)
+    pad = jnp.concatenate([pad[..., 1:], jnp.zeros_like(pad[..., :1])], -1)
+    return states, actions, pad
+
+
+def init_dynamics(spec: DynamicsSpec, key: jax.Array):
+    model = Dynamics(spec)
+    n = spec.history
+    params = model.init({"params": key}, jnp.zeros((1, n, spec.obs_dim)), jnp.zeros((1, n, spec.action_dim)),
+                        jnp.zeros((1, n)), zero_hidden(spec, (1,)))
+    return model, params

@@ -1,0 +1,152 @@
+"""Stage 2: synthetic rollouts of the current policy in the frozen world model, vetted step by step.
+
+`synthesize` starts B rollouts from real dataset windows and steps them H times. At every step the policy acts
+(with Gaussian exploration noise, clipped), the model predicts, and the candidate transition is vetted
+(`world_model.vetting`). A rollout stops for good when the VAE score passes E_max (truncation), when the
+predicted state is terminal by the environment's own rule (hopper, walker2d), or when a prediction is not finite.
+Everything is one jitted, fixed-shape computation: a [B * H] batch of transitions with a validity mask and
+per-filter counts; no host round trips.
+
+States cross two normalisations: the world model's (over all its training datasets) inside the model, the
+policy's (its own dataset's) for actions and for the transitions handed to the agent.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from offrl.datasets import Transitions
+from offrl.envs import EnvSpec, terminated
+from world_model.dynamics import decode, shift_window, zero_hidden
+from world_model.model import WorldModel, WorldModelSpec, score
+from world_model.sequences import Trajectories, gather_windows
+from world_model.vetting import Thresholds, manifold_masks, perturb, reward_penalty_factor, spread
+
+
+@dataclass(frozen=True)
+class VettingSwitches:
+    """The paper's ablations: each False removes that part (and its cost) from the computation."""
+
+    vae: bool = True  # manifold filter, truncation at E_max (the penalty needs the VAE too)
+    sensitivity: bool = True
+    mc_dropout: bool = True
+    reward_penalty: bool = True
+    perturbations: int = 10  # K
+    perturbation_sigma: float = 0.01  # in world-model-normalised units
+    mc_passes: int = 3  # k_mc
+    penalty_k: float = 1.0  # K_pen
+
+
+class SyntheticBatch(NamedTuple):
+    transitions: Transitions  # [B * H], in the policy's normalised space
+    valid: jax.Array  # [B * H] bool: accepted by every active filter
+    stats: dict  # counts of candidates and of each filter's passes, sums for means
+
+
+class PolicyView(NamedTuple):
+    """How the rollout calls the agent: act(params, policy-normalised states) and the policy's normaliser."""
+
+    act: Callable
+    mean: jax.Array
+    std: jax.Array
+
+
+def candidate_statistics(spec: WorldModelSpec, wm: WorldModel, states, actions, pad, hidden, key,
+                         switches: VettingSwitches):
+    """The deterministic prediction and the vetting statistics of candidates whose windows end at (s_t, a_t)."""
+    model = spec.dynamics_net
+    params = wm.dynamics_params
+    carries = model.apply(params, states, actions, pad, method=model.prefix)
+    last = lambda c, s, a: model.apply(params, c, s, a, pad[..., -1], method=model.last)
+    enc = last(carries, states[..., -1, :], actions[..., -1, :])
+    refine = lambda e, h, k: model.apply(params, h, e, k is None, method=model.refine,
+                                         rngs={} if k is None else {"dropout": k})
+    pred = refine(enc, hidden, None)
+    next_state, reward = decode(wm.stats, states[..., -1, :], pred)
+    out = {"pred": pred, "next_state": next_state, "reward": reward}
+    k_sens, k_mc = jax.random.split(key)
+    if switches.vae:
+        out["p"] = score(spec, wm, states[..., -1, :], actions[..., -1, :])
+    if switches.sensitivity:
+        k_s, k_a = jax.random.split(k_sens)
+        s_pert = perturb(k_s, states[..., -1, :], switches.perturbations, switches.perturbation_sigma)
+        a_pert = perturb(k_a, actions[..., -1, :], switches.perturbations, switches.perturbation_sigma)
+        enc_pert = jax.vmap(lambda s, a: last(carries, s, a))(s_pert, a_pert)
+        preds = jax.vmap(lambda e, s: decode(wm.stats, s, refine(e, hidden, None))[0])(enc_pert, s_pert)
+        out["sensitivity"] = spread(preds)[0]
+    if switches.mc_dropout:
+        keys = jax.random.split(k_mc, switches.mc_passes)
+        preds = jax.vmap(lambda k: decode(wm.stats, states[..., -1, :], refine(enc, hidden, k))[0])(keys)
+        out["mc_std"] = spread(preds)[1]
+    return out
+
+
+def synthesize(spec: WorldModelSpec, wm: WorldModel, env: EnvSpec, traj: Trajectories, policy: PolicyView,
+               policy_params, key: jax.Array, thresholds: Thresholds, switches: VettingSwitches,
+               num_rollouts: int, horizon: int, noise: float) -> SyntheticBatch:
+    """B = num_rollouts rollouts of `horizon` steps from uniformly drawn real windows."""
+    k_start, k_roll = jax.random.split(key)
+    n = spec.dynamics.history
+    t = jax.random.randint(k_start, (num_rollouts,), 0, traj.rewards.shape[0])
+    states, actions, pad = gather_windows(traj, t, n)
+
+    def act(state_wm, key):
+        raw = wm.denormalize(state_wm)
+        a = policy.act(policy_params, (raw - policy.mean) / policy.std)
+        return jnp.clip(a + noise * jax.random.normal(key, a.shape), -1.0, 1.0)
+
+    k_first, k_roll = jax.random.split(k_roll)
+    actions = actions.at[:, -1].set(act(states[:, -1], k_first))
+    carry0 = (states, actions, pad, zero_hidden(spec.dynamics, (num_rollouts,)), jnp.ones(num_rollouts, bool))
+
+    def step(carry, key):
+        states, actions, pad, hidden, alive = carry
+        k_vet, k_act = jax.random.split(key)
+        c = candidate_statistics(spec, wm, states, actions, pad, hidden, k_vet, switches)
+        next_state, reward = c["next_state"], c["reward"]
+        finite = jnp.all(jnp.isfinite(next_state), -1) & jnp.isfinite(reward)
+        ok = {"manifold": jnp.ones_like(alive), "sensitivity": jnp.ones_like(alive), "mc": jnp.ones_like(alive)}
+        truncate = ~finite
+        penalty = jnp.ones_like(reward)
+        if switches.vae:
+            ok["manifold"], too_far = manifold_masks(c["p"], thresholds.E_t, thresholds.E_max)
+            truncate = truncate | too_far
+            if switches.reward_penalty:
+                penalty = reward_penalty_factor(c["p"], switches.penalty_k, thresholds.l_p)
+        if switches.sensitivity:
+            ok["sensitivity"] = c["sensitivity"] <= thresholds.S_t
+        if switches.mc_dropout:
+            ok["mc"] = c["mc_std"] <= thresholds.D_t
+        accepted = alive & ~truncate & ok["manifold"] & ok["sensitivity"] & ok["mc"]
+        next_raw = wm.denormalize(next_state)
+        done = terminated(env, next_raw)
+        next_action = act(next_state, k_act)
+        to_policy = lambda s: (wm.denormalize(s) - policy.mean) / policy.std
+        transition = Transitions(to_policy(states[:, -1]), actions[:, -1], reward * penalty,
+                                 to_policy(next_state), next_action, done.astype(jnp.float32))
+        record = {"candidates": alive, "accepted": accepted, "truncated": alive & truncate,
+                  **{f"pass_{k}": alive & v for k, v in ok.items()}}
+        sums = {"penalty_sum": jnp.where(accepted, penalty, 0.0), "p_sum": jnp.where(accepted, c.get("p", 0.0), 0.0)}
+        new_alive = alive & ~truncate & ~done
+        states, actions, pad = shift_window(states, actions, pad, next_state, next_action)
+        return (states, actions, pad, c["pred"].hidden, new_alive), (transition, accepted, record, sums)
+
+    _, (transitions, accepted, record, sums) = jax.lax.scan(step, carry0, jax.random.split(k_roll, horizon))
+    flat = lambda x: x.reshape(-1, *x.shape[2:])
+    stats = {k: v.sum() for k, v in record.items()} | {k: v.sum() for k, v in sums.items()}
+    return SyntheticBatch(jax.tree.map(flat, transitions), flat(accepted), stats)
+
+
+def calibration_statistics(spec: WorldModelSpec, wm: WorldModel, traj: Trajectories, key: jax.Array,
+                           switches: VettingSwitches, count: int) -> dict:
+    """The vetting statistics of `count` real windows with their real actions: what quantile thresholds read."""
+    k_rows, k_vet = jax.random.split(key)
+    t = jax.random.randint(k_rows, (count,), 0, traj.rewards.shape[0])
+    states, actions, pad = gather_windows(traj, t, spec.dynamics.history)
+    c = candidate_statistics(spec, wm, states, actions, pad, zero_hidden(spec.dynamics, (count,)), k_vet, switches)
+    return {k: c[k] for k in ("p", "sensitivity", "mc_std") if k in c}

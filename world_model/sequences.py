@@ -1,0 +1,65 @@
+"""Trajectory windows for the world model: n past steps of history and the next `horizon` real steps.
+
+The flat D4RL arrays are split into episodes at terminals, time-outs and the end of the arrays. Row t of an
+episode gets the history window t - n + 1 .. t. Windows at the start of an episode are padded: positions before
+the episode's first step repeat its first state with a zero action and carry a padding flag of 1, so the model can
+tell padding from a real standing-still history. Training targets for steps t .. t + horizon - 1 are masked where
+they run past the episode's last step. Rollouts gather windows the same way (`gather_windows`).
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+
+class Trajectories(NamedTuple):
+    """Flat per-step arrays of several datasets, on the device, plus each row's episode bounds."""
+
+    states: jax.Array  # [N, obs_dim], normalised
+    actions: jax.Array  # [N, action_dim]
+    next_states: jax.Array  # [N, obs_dim], normalised true successor of row t
+    rewards: jax.Array  # [N]
+    terminals: jax.Array  # [N] float
+    episode_start: jax.Array  # [N] int32, first row of the row's episode
+    episode_end: jax.Array  # [N] int32, last row of the row's episode
+    has_next: jax.Array  # [N] float: 1 where next_states[t] is known
+
+
+def episode_bounds(terminals: np.ndarray, timeouts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """First and last row of every row's episode."""
+    ends = terminals.astype(bool) | timeouts.astype(bool)
+    ends[-1] = True
+    episode = np.concatenate([[0], np.cumsum(ends[:-1])])
+    first = np.flatnonzero(np.concatenate([[True], ends[:-1]]))
+    last = np.flatnonzero(ends)
+    return first[episode].astype(np.int32), last[episode].astype(np.int32)
+
+
+def next_states_of(arrays: dict) -> tuple[np.ndarray, np.ndarray]:
+    """The true successor of every row and whether it is known. D4RL files store `next_observations`; without
+    them, obs[t + 1] is the successor inside an episode and the last row of an episode has none."""
+    obs = arrays["observations"]
+    if "next_observations" in arrays:
+        return arrays["next_observations"], np.ones(len(obs), np.float32)
+    _, last = episode_bounds(arrays["terminals"], arrays["timeouts"])
+    shifted = np.concatenate([obs[1:], obs[-1:]])
+    return shifted, (np.arange(len(obs)) < last).astype(np.float32)
+
+
+def window_indices(t: jax.Array, episode_start: jax.Array, history: int) -> tuple[jax.Array, jax.Array]:
+    """Row indices [.., history] of the windows ending at rows `t`, and their padding flags."""
+    offsets = jnp.arange(history - 1, -1, -1)
+    raw = t[..., None] - offsets
+    start = episode_start[t][..., None]
+    return jnp.maximum(raw, start), (raw < start).astype(jnp.float32)
+
+
+def gather_windows(traj: Trajectories, t: jax.Array, history: int):
+    """History windows ending at rows t: states [.., n, d], actions [.., n, a] (zero where padded), pad [.., n]."""
+    idx, pad = window_indices(t, traj.episode_start, history)
+    actions = traj.actions[idx] * (1.0 - pad[..., None])
+    return traj.states[idx], actions, pad

@@ -1,0 +1,338 @@
+"""Stage 1: train the world model (dynamics, then VAE) on an environment's datasets, once, and cache it.
+
+    python -m world_model.train --config configs/hopper_medium.yaml [--world_model.max_epochs 20]
+
+The simulator learns from every dataset the config's `world_model` section lists (hopper random, medium and
+expert by default), so one model serves all runs on that environment: it is cached under `cache_dir` by a hash of
+its settings and of the files it read (path, size, modification time), and retrained only when those change.
+
+Training: sliding windows of `history` steps; `horizon`-step autoregressive rollouts along the real actions (the
+model's own predictions fed back into the window, the GRU state carried, the loss summed over the steps, steps
+past an episode's end masked); MSE on normalised next states and rewards; AdamW with a cosine learning-rate
+schedule and gradient clipping; validation on held-out episodes after every epoch with early stopping on its loss
+(the best parameters are kept). Then the VAE on (s, a) pairs of the same data. The report (JSON) holds the losses
+and the validation R^2 of next states and rewards for every horizon step.
+"""
+
+import dataclasses
+import hashlib
+import json
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import flax.serialization
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from offrl.config import TrainConfig, load_config
+from offrl.datasets import load_arrays
+from offrl.envs import EnvSpec, parse_dataset_name
+from world_model.dynamics import DeltaStats, DynamicsSpec, decode, init_dynamics, shift_window, zero_hidden
+from world_model.model import WorldModel, WorldModelSpec
+from world_model.sequences import Trajectories, episode_bounds, gather_windows, next_states_of
+from world_model.vae import vae_loss
+
+
+@dataclass
+class WorldModelConfig:
+    datasets: list[str] = field(default_factory=list)  # D4RL names; empty: the run's own dataset
+    dataset_paths: list[str] = field(default_factory=list)  # files or Minari folders, read besides `datasets`
+    history: int = 10  # n
+    lstm_layers: int = 10
+    lstm_hidden: int = 128
+    gru_hidden: int = 512
+    dropout: float = 0.1
+    horizon: int = 5  # tau: autoregressive training steps
+    batch_size: int = 256
+    lr: float = 1e-3
+    weight_decay: float = 1e-5
+    grad_clip: float = 1.0
+    max_epochs: int = 40
+    steps_per_epoch: int = 500
+    patience: int = 4  # epochs without a better validation loss before stopping
+    val_fraction: float = 0.1  # of episodes held out
+    val_windows: int = 4096
+    vae_hidden: int = 750
+    vae_latent: int = 0  # 0: 2 x action_dim
+    vae_kl_weight: float = 0.5
+    vae_steps: int = 20000
+    vae_batch_size: int = 256
+    vae_lr: float = 1e-3
+    seed: int = 0
+    cache_dir: str = "~/.cache/morebrac/world_models"
+
+
+@dataclass
+class StageOneConfig(TrainConfig):
+    world_model: WorldModelConfig = field(default_factory=WorldModelConfig)
+
+
+# data
+
+def sources(config: TrainConfig, wm: WorldModelConfig) -> list[tuple[str, str]]:
+    """(dataset name, dataset path) pairs the world model is trained on."""
+    pairs = [(name, "") for name in wm.datasets] + [("", path) for path in wm.dataset_paths]
+    return pairs or [(config.dataset, config.dataset_path)]
+
+
+def load_trajectories(pairs, env: str) -> tuple[dict, EnvSpec, list[str]]:
+    """The flat arrays of several datasets, concatenated (each file's last row ends an episode)."""
+    parts, spec, files = [], None, []
+    for name, path in pairs:
+        arrays, this_spec, source, _ = load_arrays(name, path, env)
+        if spec is not None and this_spec != spec:
+            raise ValueError(f"world model datasets mix environments: {spec.name} and {this_spec.name} ({source})")
+        spec = this_spec
+        next_obs, has_next = next_states_of(arrays)
+        arrays = {k: arrays[k] for k in ("observations", "actions", "rewards", "terminals", "timeouts")}
+        arrays["timeouts"] = arrays["timeouts"].copy()
+        arrays["timeouts"][-1] = True  # the end of a file is the end of an episode
+        parts.append({**arrays, "next_observations": next_obs, "has_next": has_next})
+        files.append(source)
+    merged = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+    return merged, spec, files
+
+
+def fingerprint(wm: WorldModelConfig, files: list[str], env: str) -> str:
+    """What a cached model depends on: its settings (not the cache folder) and its files' identities."""
+    settings = {k: v for k, v in dataclasses.asdict(wm).items() if k != "cache_dir"}
+    stats = []
+    for f in files:
+        st = os.stat(f if os.path.isfile(f) else os.path.join(f, "data", "main_data.hdf5"))
+        stats.append((os.path.abspath(f), st.st_size, int(st.st_mtime)))
+    blob = json.dumps({"env": env, "settings": settings, "files": stats}, sort_keys=True)
+    return hashlib.sha256(blob.encode()).hexdigest()[:16]
+
+
+def split_episodes(start: np.ndarray, val_fraction: float, seed: int) -> np.ndarray:
+    """A boolean per row: True where the row's episode is held out for validation."""
+    episodes = np.unique(start)
+    rng = np.random.default_rng(seed)
+    n_val = max(1, round(val_fraction * len(episodes))) if len(episodes) > 1 else 0
+    val = set(rng.choice(episodes, n_val, replace=False).tolist())
+    return np.isin(start, list(val))
+
+
+def make_trajectories(arrays: dict, mean: np.ndarray, std: np.ndarray) -> Trajectories:
+    start, end = episode_bounds(arrays["terminals"], arrays["timeouts"])
+    f32 = lambda x: jnp.asarray(x, jnp.float32)
+    return Trajectories(f32((arrays["observations"] - mean) / std), f32(arrays["actions"]),
+                        f32((arrays["next_observations"] - mean) / std), f32(arrays["rewards"]),
+                        f32(arrays["terminals"]), jnp.asarray(start), jnp.asarray(end), f32(arrays["has_next"]))
+
+
+def target_stats(traj: Trajectories, rows: np.ndarray) -> DeltaStats:
+    delta = np.asarray(traj.next_states - traj.states)[rows]
+    rewards = np.asarray(traj.rewards)[rows]
+    return DeltaStats(jnp.asarray(delta.mean(0)), jnp.asarray(delta.std(0) + 1e-6),
+                      jnp.asarray(rewards.mean()), jnp.asarray(rewards.std() + 1e-6))
+
+
+# dynamics training
+
+def multistep(spec: WorldModelSpec, params, traj: Trajectories, stats: DeltaStats, t, horizon: int, key=None):
+    """Autoregressive predictions along the real actions from rows t: per step (next states, rewards, masks).
+
+    Step h predicts row t + h's successor from a window whose positions after row t hold the model's own
+    predictions. A step is valid while t + h is inside t's episode and has a known successor."""
+    model = spec.dynamics_net
+    n_rows = traj.rewards.shape[0]
+    states, actions, pad = gather_windows(traj, t, spec.dynamics.history)
+    hidden = zero_hidden(spec.dynamics, t.shape)
+    end = traj.episode_end[t]
+    outputs = []
+    for h in range(horizon):
+        row = jnp.minimum(t + h, n_rows - 1)
+        valid = ((t + h) <= end) & (traj.has_next[row] > 0)
+        rngs = {} if key is None else {"dropout": jax.random.fold_in(key, h)}
+        pred = model.apply(params, states, actions, pad, hidden, deterministic=key is None, rngs=rngs)
+        next_state, reward = decode(stats, states[:, -1], pred)
+        outputs.append((next_state, reward, valid.astype(jnp.float32), row))
+        hidden = pred.hidden
+        next_action = traj.actions[jnp.minimum(row + 1, n_rows - 1)]
+        states, actions, pad = shift_window(states, actions, pad, next_state, next_action)
+    return outputs
+
+
+def dynamics_loss(spec, params, traj, stats, t, horizon, key):
+    """Sum over the horizon of masked MSE on next states (in delta-std units) and normalised rewards."""
+    total, count = 0.0, None
+    for next_state, reward, valid, row in multistep(spec, params, traj, stats, t, horizon, key):
+        state_err = jnp.mean(((next_state - traj.next_states[row]) / stats.delta_std) ** 2, -1)
+        reward_err = ((reward - traj.rewards[row]) / stats.reward_std) ** 2
+        count = jnp.maximum(valid.sum(), 1.0) if count is None else count
+        total = total + jnp.sum(valid * (state_err + reward_err)) / count
+    return total
+
+
+def r2_per_step(spec, params, traj, stats, t, horizon) -> dict:
+    """Validation R^2 of next states (averaged over dimensions) and of rewards, per horizon step."""
+    report = {"r2_state": [], "r2_reward": [], "mse_state": []}
+    for next_state, reward, valid, row in multistep(spec, params, traj, stats, t, horizon):
+        m = np.asarray(valid) > 0
+        true_s, true_r = np.asarray(traj.next_states[row])[m], np.asarray(traj.rewards[row])[m]
+        pred_s, pred_r = np.asarray(next_state)[m], np.asarray(reward)[m]
+        ss_res = ((pred_s - true_s) ** 2).sum(0)
+        ss_tot = ((true_s - true_s.mean(0)) ** 2).sum(0) + 1e-12
+        report["r2_state"].append(float(np.mean(1 - ss_res / ss_tot)))
+        report["r2_reward"].append(float(1 - ((pred_r - true_r) ** 2).sum() / (((true_r - true_r.mean()) ** 2).sum()
+                                                                               + 1e-12)))
+        report["mse_state"].append(float(((pred_s - true_s) ** 2).mean()))
+    return report
+
+
+def train_dynamics(cfg: WorldModelConfig, spec: WorldModelSpec, traj, stats, train_rows, val_rows, key, log):
+    _, params = init_dynamics(spec.dynamics, key)
+    total_steps = cfg.max_epochs * cfg.steps_per_epoch
+    schedule = optax.cosine_decay_schedule(cfg.lr, total_steps)
+    optimizer = optax.chain(optax.clip_by_global_norm(cfg.grad_clip),
+                            optax.adamw(schedule, weight_decay=cfg.weight_decay))
+    train_rows_dev = jnp.asarray(train_rows)
+
+    @jax.jit
+    def epoch(params, opt_state, key):
+        def step(carry, key):
+            params, opt_state = carry
+            k_rows, k_drop = jax.random.split(key)
+            t = train_rows_dev[jax.random.randint(k_rows, (cfg.batch_size,), 0, train_rows_dev.shape[0])]
+            loss, grads = jax.value_and_grad(dynamics_loss, argnums=1)(spec, params, traj, stats, t, cfg.horizon,
+                                                                        k_drop)
+            updates, opt_state = optimizer.update(grads, opt_state, params)
+            return (optax.apply_updates(params, updates), opt_state), loss
+
+        (params, opt_state), losses = jax.lax.scan(step, (params, opt_state),
+                                                   jax.random.split(key, cfg.steps_per_epoch))
+        return params, opt_state, losses.mean()
+
+    val_t = jnp.asarray(val_rows[np.random.default_rng(cfg.seed).permutation(len(val_rows))[:cfg.val_windows]])
+    val_loss_fn = jax.jit(lambda p: dynamics_loss(spec, p, traj, stats, val_t, cfg.horizon, None))
+    opt_state = optimizer.init(params)
+    best = (np.inf, params, 0)
+    history = []
+    for e in range(1, cfg.max_epochs + 1):
+        key, sub = jax.random.split(key)
+        params, opt_state, train_loss = epoch(params, opt_state, sub)
+        val_loss = float(val_loss_fn(params))
+        if not np.isfinite(val_loss):
+            raise FloatingPointError(f"world model validation loss became {val_loss} in epoch {e}")
+        history.append({"epoch": e, "train_loss": float(train_loss), "val_loss": val_loss})
+        log(f"  dynamics epoch {e}: train {float(train_loss):.4f}  val {val_loss:.4f}")
+        if val_loss < best[0]:
+            best = (val_loss, params, e)
+        elif e - best[2] >= cfg.patience:
+            log(f"  early stop: no better validation loss since epoch {best[2]}")
+            break
+    return best[1], history, r2_per_step(spec, best[1], traj, stats, val_t, cfg.horizon), best[2]
+
+
+def train_vae(cfg: WorldModelConfig, spec: WorldModelSpec, traj, train_rows, key, log):
+    net = spec.vae_net
+    params = net.init(key, jnp.zeros((1, net.input_dim)))
+    optimizer = optax.adam(cfg.vae_lr)
+    rows = jnp.asarray(train_rows)
+    x_all = jnp.concatenate([traj.states, traj.actions], -1)
+
+    @jax.jit
+    def run(params, opt_state, key):
+        def step(carry, key):
+            params, opt_state = carry
+            k_rows, k_z = jax.random.split(key)
+            x = x_all[rows[jax.random.randint(k_rows, (cfg.vae_batch_size,), 0, rows.shape[0])]]
+            (loss, _), grads = jax.value_and_grad(lambda p: vae_loss(net, p, x, k_z, cfg.vae_kl_weight),
+                                                  has_aux=True)(params)
+            updates, opt_state = optimizer.update(grads, opt_state, params)
+            return (optax.apply_updates(params, updates), opt_state), loss
+
+        (params, opt_state), losses = jax.lax.scan(step, (params, opt_state), jax.random.split(key, cfg.vae_steps))
+        return params, losses
+
+    params, losses = run(params, optimizer.init(params), key)
+    losses = np.asarray(losses)
+    log(f"  VAE: loss {losses[:100].mean():.3f} -> {losses[-100:].mean():.3f} over {cfg.vae_steps} steps")
+    return params, {"vae_loss_first": float(losses[:100].mean()), "vae_loss_last": float(losses[-100:].mean())}
+
+
+def fit(cfg: WorldModelConfig, arrays: dict, env: EnvSpec, log=print) -> tuple[WorldModel, WorldModelSpec, dict]:
+    """Train dynamics and VAE on the merged flat arrays; returns the frozen model and its report."""
+    tic = time.perf_counter()
+    obs = arrays["observations"]
+    mean, std = obs.mean(0).astype(np.float32), (obs.std(0) + 1e-3).astype(np.float32)
+    traj = make_trajectories(arrays, mean, std)
+    start = np.asarray(traj.episode_start)
+    has_next = np.asarray(traj.has_next) > 0
+    is_val = split_episodes(start, cfg.val_fraction, cfg.seed)
+    train_rows = np.flatnonzero(has_next & ~is_val).astype(np.int32)
+    val_rows = np.flatnonzero(has_next & is_val).astype(np.int32)
+    if len(val_rows) == 0:
+        val_rows = train_rows
+    spec = WorldModelSpec(DynamicsSpec(env.obs_dim, env.action_dim, cfg.history, cfg.lstm_layers, cfg.lstm_hidden,
+                                       cfg.gru_hidden, cfg.dropout), cfg.vae_hidden, cfg.vae_latent, cfg.vae_kl_weight)
+    stats = target_stats(traj, train_rows)
+    key_dyn, key_vae = jax.random.split(jax.random.PRNGKey(cfg.seed))
+    log(f"world model for {env.gym_id}: {len(train_rows)} training rows, {len(val_rows)} validation rows")
+    dyn_params, history, r2, best_epoch = train_dynamics(cfg, spec, traj, stats, train_rows, val_rows, key_dyn, log)
+    dyn_seconds = time.perf_counter() - tic
+    vae_params, vae_report = train_vae(cfg, spec, traj, train_rows, key_vae, log)
+    wm = WorldModel(dyn_params, vae_params, jnp.asarray(mean), jnp.asarray(std), stats)
+    report = {"env": env.gym_id, "train_rows": len(train_rows), "val_rows": len(val_rows),
+              "best_epoch": best_epoch, "epochs": history, **r2, **vae_report,
+              "dynamics_seconds": dyn_seconds, "total_seconds": time.perf_counter() - tic,
+              "device": jax.devices()[0].device_kind}
+    log(f"  validation R^2 per horizon step: states {np.round(r2['r2_state'], 3).tolist()}, "
+        f"rewards {np.round(r2['r2_reward'], 3).tolist()}")
+    return wm, spec, report
+
+
+# cache
+
+def save(folder: Path, wm: WorldModel, spec: WorldModelSpec, report: dict) -> None:
+    folder.mkdir(parents=True, exist_ok=True)
+    (folder / "report.json").write_text(json.dumps(report, indent=2))
+    (folder / "spec.json").write_text(json.dumps(dataclasses.asdict(spec)))
+    tmp = folder / "model.msgpack.tmp"
+    tmp.write_bytes(flax.serialization.msgpack_serialize(flax.serialization.to_state_dict(wm)))
+    os.replace(tmp, folder / "model.msgpack")
+
+
+def load(folder: Path) -> tuple[WorldModel, WorldModelSpec, dict]:
+    raw = json.loads((folder / "spec.json").read_text())
+    spec = WorldModelSpec(DynamicsSpec(**raw.pop("dynamics")), **raw)
+    _, dyn = init_dynamics(spec.dynamics, jax.random.PRNGKey(0))
+    vae = spec.vae_net.init(jax.random.PRNGKey(0), jnp.zeros((1, spec.vae_net.input_dim)))
+    d = spec.dynamics
+    template = WorldModel(dyn, vae, jnp.zeros(d.obs_dim), jnp.zeros(d.obs_dim),
+                          DeltaStats(jnp.zeros(d.obs_dim), jnp.zeros(d.obs_dim), jnp.zeros(()), jnp.zeros(())))
+    state = flax.serialization.msgpack_restore((folder / "model.msgpack").read_bytes())
+    wm = flax.serialization.from_state_dict(template, state)
+    return wm, spec, json.loads((folder / "report.json").read_text())
+
+
+def world_model_for(config: TrainConfig, wm_cfg: WorldModelConfig, log=print):
+    """The cached world model for this config's environment and datasets, trained first if needed."""
+    pairs = sources(config, wm_cfg)
+    env = config.env or (parse_dataset_name(config.dataset)[0].name if config.dataset and not
+                         config.dataset.startswith("minari:") else "")
+    arrays, spec_env, files = load_trajectories(pairs, env)
+    folder = Path(wm_cfg.cache_dir).expanduser() / f"{spec_env.name}-{fingerprint(wm_cfg, files, spec_env.name)}"
+    if (folder / "model.msgpack").exists():
+        log(f"reusing the world model in {folder}")
+        wm, spec, report = load(folder)
+        return wm, spec, report, folder
+    wm, spec, report = fit(wm_cfg, arrays, spec_env, log)
+    report["datasets"] = files
+    save(folder, wm, spec, report)
+    log(f"world model saved to {folder}")
+    return wm, spec, report, folder
+
+
+def main(argv=None):
+    config = load_config(StageOneConfig, ("world_model",), argv)
+    return world_model_for(config, config.world_model)
+
+
+if __name__ == "__main__":
+    main()
