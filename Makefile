@@ -7,11 +7,11 @@ install:
 	$(PYTHON) -m pip install -q -r requirements.txt
 	$(PYTHON) -m pip install -q --no-deps -e .
 
-# Make a small hopper dataset with the collector, train ReBRAC briefly, evaluate, plot.
+# Make a small hopper dataset with the collector, train a small world model and MoReBRAC briefly, evaluate, plot.
 demo: install
 	$(PYTHON) -m offrl.collect --env hopper --policy random --steps 50000 --workers 2 --out $(DEMO_DATA)
 	rm -rf runs/demo
-	$(PYTHON) algorithms/rebrac.py --config configs/demo_hopper.yaml
+	$(PYTHON) algorithms/morebrac.py --config configs/demo_hopper.yaml
 	@echo "learning curve: runs/demo/learning_curve.png, scores: runs/demo/final_scores.json"
 
 test: install

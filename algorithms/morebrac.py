@@ -95,9 +95,12 @@ class MoReBRACState(NamedTuple):
 
 def batch_counts(p: MoReBRACParams, batch_size: int) -> tuple[int, int, int]:
     """Exact (offline, synthetic, salient) rows per batch; without the PRB its share goes to synthetic."""
-    synthetic = round(batch_size * (p.synthetic_fraction + (0.0 if p.use_prb else p.salient_fraction)))
+    total = p.offline_fraction + p.synthetic_fraction + p.salient_fraction
+    if abs(total - 1.0) > 1e-6:
+        raise ValueError(f"morebrac batch fractions must sum to 1, got {total}")
+    offline = round(batch_size * p.offline_fraction)
     salient = round(batch_size * p.salient_fraction) if p.use_prb else 0
-    return batch_size - synthetic - salient, synthetic, salient
+    return offline, batch_size - offline - salient, salient
 
 
 def sample_or_offline(key, buffer: RingBuffer, data: Transitions, shape) -> Transitions:

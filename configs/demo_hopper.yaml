@@ -1,9 +1,10 @@
-# The README's demo: a small random-policy hopper dataset made by `python -m offrl.collect` (see the Makefile)
-# and a short ReBRAC run that fits in a few minutes on 2 CPU cores. Not a benchmark setting.
+# The README's demo: a small random-policy hopper dataset made by `python -m offrl.collect` (see the Makefile),
+# a small world model trained on it, and a short MoReBRAC run (ReBRAC reads the same file), all in a few
+# minutes on 2 CPU cores. Not a benchmark setting: networks and schedules are shrunk to fit.
 dataset_path: data/hopper_random_demo.hdf5
 env: hopper
 run_name: demo
-num_epochs: 20
+num_epochs: 16
 updates_per_epoch: 500
 eval_every: 4
 eval_episodes: 5
@@ -13,3 +14,24 @@ rebrac:
   batch_size: 256
   actor_bc_coef: 0.001  # hopper-random's published betas
   critic_bc_coef: 0.01
+
+world_model:  # no datasets listed: trained on the run's own dataset
+  lstm_layers: 2
+  lstm_hidden: 64
+  gru_hidden: 128
+  horizon: 3
+  batch_size: 128
+  max_epochs: 4
+  steps_per_epoch: 100
+  vae_hidden: 128
+  vae_steps: 1000
+  cache_dir: data/world_models
+
+morebrac:
+  warmup_updates: 2000
+  synth_every: 250
+  rollouts: 256
+  rollout_length: 5
+  synthetic_capacity: 50000
+  salient_capacity: 5000
+  calibration_windows: 2000

@@ -5,3 +5,22 @@ dataset: halfcheetah-random-v2
 rebrac:
   actor_bc_coef: 0.001
   critic_bc_coef: 0.1
+
+# World model (world_model/train.py): trained once per environment on these datasets and cached; every
+# halfcheetah config lists the same ones, so they share it. Sizes and training settings: WorldModelConfig.
+world_model:
+  datasets: [halfcheetah-random-v2, halfcheetah-medium-v2, halfcheetah-expert-v2]
+
+# MoReBRAC (algorithms/morebrac.py): ReBRAC's betas above, plus synthesis and vetting (MoReBRACParams).
+# Thresholds are numbers or quantiles of the statistic on this dataset ("q0.95").
+morebrac:
+  warmup_updates: 100000
+  synth_every: 1000
+  rollouts: 10000
+  rollout_length: 5
+  E_t: q0.95
+  E_max: q0.99
+  S_t: q0.95
+  D_t: q0.95
+  l_p: q0.5
+  K_pen: 1.0

@@ -54,6 +54,7 @@ class WorldModelConfig:
     max_epochs: int = 40
     steps_per_epoch: int = 500
     patience: int = 4  # epochs without a better validation loss before stopping
+    time_limit_minutes: float = 0.0  # stop the dynamics after the epoch that passes this (0: no limit)
     val_fraction: float = 0.1  # of episodes held out
     val_windows: int = 4096
     vae_hidden: int = 750
@@ -213,6 +214,7 @@ def train_dynamics(cfg: WorldModelConfig, spec: WorldModelSpec, traj, stats, tra
     opt_state = optimizer.init(params)
     best = (np.inf, params, 0)
     history = []
+    tic = time.perf_counter()
     for e in range(1, cfg.max_epochs + 1):
         key, sub = jax.random.split(key)
         params, opt_state, train_loss = epoch(params, opt_state, sub)
@@ -225,6 +227,9 @@ def train_dynamics(cfg: WorldModelConfig, spec: WorldModelSpec, traj, stats, tra
             best = (val_loss, params, e)
         elif e - best[2] >= cfg.patience:
             log(f"  early stop: no better validation loss since epoch {best[2]}")
+            break
+        if cfg.time_limit_minutes and time.perf_counter() - tic > 60 * cfg.time_limit_minutes:
+            log(f"  time limit of {cfg.time_limit_minutes} min reached after epoch {e}")
             break
     return best[1], history, r2_per_step(spec, best[1], traj, stats, val_t, cfg.horizon), best[2]
 

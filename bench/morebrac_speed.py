@@ -1,0 +1,90 @@
+"""MoReBRAC's cost: wall-clock against ReBRAC for the same updates, and vetted candidates per second.
+
+    python bench/morebrac_speed.py --config configs/hopper_medium.yaml --dataset_path data/hopper_medium.hdf5 \
+        [--epochs 5] [--rollouts 10000 50000] [any morebrac.py override, e.g. --num_seeds 3]
+
+The world model comes from the config's `world_model` section (trained first if it is not cached). Both
+algorithms run `--epochs` timed jitted epochs after one warm-up epoch that compiles, with the same seeds,
+updates per epoch and batch size, evaluation excluded; MoReBRAC's epochs are hybrid ones (synthesis included).
+Synthesis alone is then timed for each `--rollouts` count: candidates are the live (s, a) pairs that were
+vetted, so rollouts cut short by termination or truncation count only their live steps.
+"""
+
+import argparse
+import time
+
+import jax
+import numpy as np
+
+from algorithms import morebrac, rebrac
+from offrl.config import load_config
+from offrl.seeds import seed_keys, vmap_seeds
+from offrl.training import load_training_data
+from world_model.rollouts import PolicyView, VettingSwitches, synthesize
+from world_model.train import load_trajectories, make_trajectories, world_model_for
+
+
+def time_epochs(init, epoch, config, data, epochs: int) -> float:
+    state = jax.jit(vmap_seeds(init))(seed_keys(config))
+    fn = jax.jit(vmap_seeds(epoch, in_axes=(0, None)), donate_argnums=0)
+    state, info = fn(state, data)
+    jax.block_until_ready(info)
+    tic = time.perf_counter()
+    for _ in range(epochs):
+        state, info = fn(state, data)
+    jax.block_until_ready(info)
+    return (time.perf_counter() - tic) / epochs
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--epochs", type=int, default=5)
+    parser.add_argument("--rollouts", type=int, nargs="+", default=[10_000, 50_000])
+    args, rest = parser.parse_known_args()
+    config = load_config(morebrac.MoReBRACConfig, ("rebrac", "morebrac", "world_model"), rest)
+    wm, wm_spec, _report, _ = world_model_for(config, config.world_model)
+    dataset, normalizer, offline = load_training_data(config)
+    arrays, _, _ = load_trajectories([(config.dataset, config.dataset_path)], config.env)
+    traj = make_trajectories(arrays, np.asarray(wm.state_mean), np.asarray(wm.state_std))
+    thresholds, _ = morebrac.calibrate_thresholds(config.morebrac, wm_spec, wm, traj, config.seed)
+    spec = dataset.spec
+    device = jax.devices()[0]
+    print(f"device: {device.platform} {device.device_kind}; {config.num_seeds} seeds; {config.updates_per_epoch} "
+          f"updates per epoch, batch {config.rebrac.batch_size}; synthesis every {config.morebrac.synth_every} "
+          f"updates with {config.morebrac.rollouts} rollouts x {config.morebrac.rollout_length} steps")
+
+    base = rebrac.make_algorithm(rebrac.ReBRACConfig(**{k: getattr(config, k) for k in (
+        "seed", "num_seeds", "updates_per_epoch", "scan_unroll")}, rebrac=config.rebrac), spec.obs_dim,
+        spec.action_dim)
+    mb = morebrac.make_morebrac(config, spec.obs_dim, spec.action_dim, wm_spec, spec, thresholds, normalizer.mean,
+                                normalizer.std)
+    t_rebrac = time_epochs(base.init, base.epoch, config, offline, args.epochs)
+    t_morebrac = time_epochs(mb.init, mb.epoch, config, morebrac.MoReBRACData(offline, traj, wm), args.epochs)
+    print("| algorithm | seconds per epoch | updates/s (each seed) | vs ReBRAC |\n|---|---|---|---|")
+    for name, t in (("ReBRAC", t_rebrac), ("MoReBRAC", t_morebrac)):
+        print(f"| {name} | {t:.3f} | {config.updates_per_epoch / t:,.0f} | {t / t_rebrac:.2f}x |")
+
+    p = config.morebrac
+    switches = VettingSwitches(p.use_vae, p.use_sensitivity, p.use_mc_dropout, p.use_reward_penalty,
+                               p.perturbations, p.perturbation_sigma, p.mc_passes, p.K_pen)
+    ac = rebrac.ActorCritic.create(config.rebrac, spec.action_dim)
+    params = ac.init(jax.random.PRNGKey(0), spec.obs_dim, spec.action_dim).actor.params
+    policy = PolicyView(ac.actor.apply, normalizer.mean, normalizer.std)
+    print("\n| rollouts x steps | seconds per round | vetted candidates | candidates/s | accepted |\n|---|---|---|---|---|")
+    for b in args.rollouts:
+        fn = jax.jit(lambda key, b=b: synthesize(wm_spec, wm, spec, traj, policy, params, key, thresholds, switches,
+                                                  b, p.rollout_length, p.exploration_noise).stats)
+        jax.block_until_ready(fn(jax.random.PRNGKey(0)))
+        tic = time.perf_counter()
+        rounds = 5
+        for k in range(rounds):
+            stats = fn(jax.random.PRNGKey(k + 1))
+        jax.block_until_ready(stats)
+        seconds = (time.perf_counter() - tic) / rounds
+        vetted = int(stats["candidates"])
+        print(f"| {b} x {p.rollout_length} | {seconds:.4f} | {vetted} | {vetted / seconds:,.0f} | "
+              f"{int(stats['accepted']) / max(vetted, 1):.1%} |")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,202 @@
+"""MoReBRAC: batch composition, warm-up, synthesis and each ablation flag, and an end-to-end run."""
+
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from algorithms import morebrac
+from algorithms.morebrac import (
+    MoReBRACParams,
+    MoReBRACState,
+    batch_counts,
+    hybrid_batches,
+    salient_mask,
+    uniform_batches,
+)
+from algorithms.rebrac import ActorCritic, ReBRACParams
+from offrl.config import TrainConfig
+from offrl.datasets import Transitions, load_dataset
+from offrl.envs import env_spec
+from offrl.replay import RingBuffer
+from world_model.rollouts import PolicyView, VettingSwitches, synthesize
+from world_model.train import WorldModelConfig, load_trajectories, make_trajectories, world_model_for
+from world_model.vetting import Thresholds
+
+WM = {"history": 3, "lstm_layers": 2, "lstm_hidden": 16, "gru_hidden": 16, "horizon": 2, "batch_size": 64, "max_epochs": 1,
+          "steps_per_epoch": 20, "vae_hidden": 32, "vae_steps": 50, "val_windows": 256}
+
+
+def marked(n, value, obs_dim=11, act_dim=3):
+    """Transitions whose every field holds `value`, so a batch tells where each row came from."""
+    f = lambda *s: jnp.full((n, *s), value, jnp.float32)
+    return Transitions(f(obs_dim), f(act_dim), f(), f(obs_dim), f(act_dim), f())
+
+
+def buffers_with(n_syn, n_sal, capacity=64):
+    syn = RingBuffer.empty(capacity, 11, 3).add(marked(n_syn, 1.0), jnp.ones(n_syn, bool))
+    sal = RingBuffer.empty(capacity, 11, 3).add(marked(n_sal, 2.0), jnp.ones(n_sal, bool))
+    return MoReBRACState(None, syn, sal)
+
+
+def test_hybrid_batches_have_exact_counts():
+    p = MoReBRACParams()
+    assert batch_counts(p, 1024) == (614, 308, 102)
+    state = buffers_with(10, 5)
+    rewards = hybrid_batches(jax.random.PRNGKey(0), marked(100, 0.0), state, p, 2, 1024).rewards
+    assert rewards.shape == (2, 1024)
+    for row in np.asarray(rewards):
+        assert [(row == v).sum() for v in (0.0, 1.0, 2.0)] == [614, 308, 102]
+
+
+def test_empty_buffers_fall_back_to_offline_rows():
+    state = MoReBRACState(None, RingBuffer.empty(8, 11, 3), RingBuffer.empty(8, 11, 3))
+    rewards = hybrid_batches(jax.random.PRNGKey(0), marked(100, 0.0), state, MoReBRACParams(), 1, 256).rewards
+    assert float(jnp.abs(rewards).max()) == 0.0
+
+
+def test_no_prb_gives_its_share_to_the_synthetic_buffer():
+    p = MoReBRACParams(use_prb=False)
+    assert batch_counts(p, 1024) == (614, 410, 0)
+    rewards = np.asarray(hybrid_batches(jax.random.PRNGKey(1), marked(100, 0.0), buffers_with(10, 5), p, 1,
+                                        1024).rewards)
+    assert (rewards == 2.0).sum() == 0 and (rewards == 1.0).sum() == 410
+
+
+def test_no_hybrid_sampling_is_uniform_over_offline_and_synthetic_rows():
+    state = buffers_with(60, 5, capacity=64)
+    rewards = np.asarray(uniform_batches(jax.random.PRNGKey(2), marked(40, 0.0), state, 4, 1000).rewards)
+    share = (rewards == 1.0).mean()
+    assert abs(share - 0.6) < 0.03 and (rewards == 2.0).sum() == 0  # 60 of 100 rows are synthetic
+
+
+def test_salient_rule_takes_top_and_bottom_rewards():
+    rewards = jnp.arange(20.0)
+    accepted = jnp.arange(20) % 2 == 0  # accepted rewards 0, 2, ..., 18
+    mask = np.asarray(salient_mask(rewards, accepted, 0.1))
+    assert np.flatnonzero(mask).tolist() == [0, 18]
+
+
+@pytest.fixture(scope="module")
+def world(hopper_random_file, tmp_path_factory):
+    cfg = WorldModelConfig(**WM, dataset_paths=[hopper_random_file],
+                           cache_dir=str(tmp_path_factory.mktemp("wm_cache")))
+    config = TrainConfig(dataset_path=hopper_random_file, env="hopper")
+    wm, spec, _, _ = world_model_for(config, cfg, log=lambda *_: None)
+    arrays, _, _ = load_trajectories([("", hopper_random_file)], "hopper")
+    traj = make_trajectories(arrays, np.asarray(wm.state_mean), np.asarray(wm.state_std))
+    ac = ActorCritic.create(ReBRACParams(hidden_dim=16, num_layers=2), 3)
+    params = ac.init(jax.random.PRNGKey(0), 11, 3).actor.params
+    obs = load_dataset(dataset_path=hopper_random_file).transitions.observations
+    policy = PolicyView(ac.actor.apply, jnp.asarray(obs.mean(0)), jnp.asarray(obs.std(0) + 1e-3))
+    return cfg, wm, spec, traj, policy, params
+
+
+def run_synthesis(world, switches, thresholds, key=0):
+    _, wm, spec, traj, policy, params = world
+    fn = jax.jit(lambda k: synthesize(spec, wm, env_spec("hopper"), traj, policy, params, k, thresholds, switches,
+                                      64, 3, 0.1))
+    return jax.device_get(fn(jax.random.PRNGKey(key)))
+
+
+def test_synthesis_shapes_and_open_thresholds_accept_all_live_candidates(world):
+    out = run_synthesis(world, VettingSwitches(), Thresholds(np.inf, np.inf, np.inf, np.inf, np.inf))
+    assert out.transitions.observations.shape == (192, 11) and out.valid.shape == (192,)
+    assert out.stats["accepted"] == out.stats["candidates"] > 0
+    assert out.stats["truncated"] == 0
+    # No penalty while p <= l_p = inf: rewards are the model's own.
+    assert out.stats["penalty_sum"] == pytest.approx(out.stats["accepted"])
+
+
+def test_truncation_at_e_max_stops_rollouts(world):
+    out = run_synthesis(world, VettingSwitches(), Thresholds(np.inf, -np.inf, np.inf, np.inf, np.inf))
+    assert out.stats["candidates"] == 64 and out.stats["truncated"] == 64 and out.stats["accepted"] == 0
+
+
+def threshold_at_median(world):
+    """Thresholds that each reject about half of the real windows; the penalty starts at p's 10th percentile."""
+    _, wm, spec, traj, _policy, _params = world
+    from world_model.rollouts import calibration_statistics
+
+    stats = jax.device_get(calibration_statistics(spec, wm, traj, jax.random.PRNGKey(5), VettingSwitches(), 512))
+    med = {k: float(np.median(v)) for k, v in stats.items()}
+    return Thresholds(med["p"], np.inf, med["sensitivity"], med["mc_std"], float(np.quantile(stats["p"], 0.1)))
+
+
+@pytest.mark.parametrize("flag,stat", [("vae", "pass_manifold"), ("sensitivity", "pass_sensitivity"),
+                                       ("mc_dropout", "pass_mc")])
+def test_each_filter_flag_switches_off_only_its_filter(world, flag, stat):
+    thresholds = threshold_at_median(world)
+    full = run_synthesis(world, VettingSwitches(), thresholds)
+    off = run_synthesis(world, VettingSwitches(**{flag: False}), thresholds)
+    assert full.stats[stat] < full.stats["candidates"]  # the filter was rejecting something
+    assert off.stats[stat] == off.stats["candidates"]  # and now lets everything through
+    others = {"pass_manifold", "pass_sensitivity", "pass_mc"} - {stat}
+    if flag != "vae":  # without the VAE there is no truncation, so later steps see more candidates
+        assert off.stats["candidates"] == full.stats["candidates"]
+        assert all(off.stats[k] == full.stats[k] for k in others)
+        np.testing.assert_allclose(off.transitions.rewards, full.transitions.rewards, rtol=1e-6)
+    assert off.stats["accepted"] > full.stats["accepted"]
+
+
+def test_reward_penalty_flag_changes_rewards_only(world):
+    thresholds = threshold_at_median(world)
+    full = run_synthesis(world, VettingSwitches(), thresholds)
+    off = run_synthesis(world, VettingSwitches(reward_penalty=False), thresholds)
+    assert all(off.stats[k] == full.stats[k] for k in ("candidates", "accepted", "pass_manifold", "pass_mc"))
+    np.testing.assert_array_equal(off.valid, full.valid)
+    np.testing.assert_allclose(off.transitions.observations, full.transitions.observations)
+    penalised = full.transitions.rewards != off.transitions.rewards
+    assert penalised.any() and full.stats["penalty_sum"] < off.stats["penalty_sum"] == off.stats["accepted"]
+    # Penalised rewards are the raw ones divided by 1 + K (p - l_p) > 1.
+    assert (np.abs(full.transitions.rewards[penalised]) < np.abs(off.transitions.rewards[penalised])).all()
+
+
+TINY_RUN = ["--num_epochs", "4", "--updates_per_epoch", "8", "--eval_every", "2", "--eval_episodes", "1",
+            "--num_seeds", "2", "--wandb_mode", "disabled", "--rebrac.hidden_dim", "16", "--rebrac.batch_size", "32",
+            "--morebrac.warmup_updates", "8", "--morebrac.synth_every", "4", "--morebrac.rollouts", "16",
+            "--morebrac.synthetic_capacity", "256", "--morebrac.salient_capacity", "64",
+            "--morebrac.calibration_windows", "256"]
+
+
+def wm_args(world):
+    cfg = world[0]
+    out = []
+    for k, v in WM.items():
+        out += [f"--world_model.{k}", str(v)]
+    return out + ["--world_model.dataset_paths", f"[{cfg.dataset_paths[0]}]", "--world_model.cache_dir", cfg.cache_dir]
+
+
+def test_morebrac_end_to_end(world, hopper_random_file, tmp_path):
+    summary = morebrac.main(["--dataset_path", hopper_random_file, "--output_dir", str(tmp_path), "--run_name",
+                             "mb", *TINY_RUN, *wm_args(world)])
+    folder = tmp_path / "mb"
+    records = [json.loads(line) for line in (folder / "metrics.jsonl").read_text().splitlines()]
+    epochs = [r for r in records if "critic_loss" in r]
+    assert "synth/acceptance_rate" not in epochs[0]  # epoch 1 is the warm-up: offline only
+    for r in epochs[1:]:
+        assert len(r["synth/acceptance_rate"]) == 2
+        # Two synthesis rounds per epoch, 16 rollouts of at most 5 steps each, all alive at their first step.
+        assert 2 * 16 <= r["synth/candidates"][0] <= 2 * 16 * 5
+    assert epochs[-1]["synth/synthetic_fill"][0] > 0
+    extra = json.loads((folder / "extra.json").read_text())
+    assert set(extra["thresholds"]) == {"E_t", "E_max", "S_t", "D_t", "l_p"} and extra["world_model"]["r2_state"]
+    assert len(summary["normalized_score"]["per_seed"]) == 2
+
+
+def test_ablation_configs_reach_the_algorithm(world, hopper_random_file):
+    config = morebrac.load_config(morebrac.MoReBRACConfig, ("rebrac", "morebrac", "world_model"),
+                                  ["--dataset_path", hopper_random_file, *TINY_RUN, "--morebrac.hybrid_sampling",
+                                   "false", "--morebrac.use_vae", "false"])
+    thresholds = Thresholds(1.0, 2.0, 1.0, 1.0, 1.0)
+    algo = morebrac.make_morebrac(config, 11, 3, world[2], env_spec("hopper"), thresholds, np.zeros(11),
+                                  np.ones(11))
+    assert algo.warmup_epochs == 0  # no hybrid sampling: uniform from the start
+    config.morebrac.hybrid_sampling = True
+    assert morebrac.make_morebrac(config, 11, 3, world[2], env_spec("hopper"), thresholds, np.zeros(11),
+                                  np.ones(11)).warmup_epochs == 1
+    with pytest.raises(ValueError, match="multiple of morebrac.synth_every"):
+        config.morebrac.synth_every = 3
+        morebrac.make_morebrac(config, 11, 3, world[2], env_spec("hopper"), thresholds, np.zeros(11), np.ones(11))

@@ -1,0 +1,212 @@
+"""The world model: windows, shapes and masks, learning a toy system, MC dropout, the VAE, vetting, the cache."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import world_model.train as wm_train
+from offrl.config import TrainConfig
+from offrl.envs import env_spec
+from world_model.dynamics import DeltaStats, DynamicsSpec, init_dynamics, zero_hidden
+from world_model.model import WorldModelSpec
+from world_model.sequences import episode_bounds, gather_windows, next_states_of
+from world_model.train import WorldModelConfig, dynamics_loss, make_trajectories, multistep
+from world_model.vae import VAE, negative_elbo, vae_loss
+from world_model.vetting import calibrate, manifold_masks, parse_threshold, reward_penalty_factor, spread
+
+TINY = {"history": 3, "lstm_layers": 2, "lstm_hidden": 16, "gru_hidden": 16, "horizon": 3, "batch_size": 64, "max_epochs": 2,
+            "steps_per_epoch": 20, "vae_hidden": 32, "vae_steps": 50, "val_windows": 256}
+
+
+def flat_arrays(episode_lengths, obs_dim=2, act_dim=1, seed=0, terminal_last=None):
+    rng = np.random.default_rng(seed)
+    n = sum(episode_lengths)
+    terminals, timeouts = np.zeros(n, bool), np.zeros(n, bool)
+    ends = np.cumsum(episode_lengths) - 1
+    for i, e in enumerate(ends):
+        (terminals if terminal_last and terminal_last[i] else timeouts)[e] = True
+    obs = rng.standard_normal((n, obs_dim)).astype(np.float32)
+    return {"observations": obs, "actions": rng.uniform(-1, 1, (n, act_dim)).astype(np.float32),
+            "rewards": rng.standard_normal(n).astype(np.float32), "terminals": terminals, "timeouts": timeouts,
+            "next_observations": rng.standard_normal((n, obs_dim)).astype(np.float32),
+            "has_next": np.ones(n, np.float32)}
+
+
+def test_episode_bounds_and_next_states():
+    arrays = flat_arrays([3, 2, 4], terminal_last=[True, False, False])
+    start, end = episode_bounds(arrays["terminals"], arrays["timeouts"])
+    np.testing.assert_array_equal(start, [0, 0, 0, 3, 3, 5, 5, 5, 5])
+    np.testing.assert_array_equal(end, [2, 2, 2, 4, 4, 8, 8, 8, 8])
+    no_next = {k: v for k, v in arrays.items() if k != "next_observations"}
+    shifted, has_next = next_states_of(no_next)
+    np.testing.assert_array_equal(has_next, [1, 1, 0, 1, 0, 1, 1, 1, 0])
+    np.testing.assert_array_equal(shifted[0], arrays["observations"][1])
+
+
+def test_windows_are_padded_at_episode_start():
+    arrays = flat_arrays([3, 4])
+    traj = make_trajectories(arrays, np.zeros(2, np.float32), np.ones(2, np.float32))
+    states, actions, pad = gather_windows(traj, jnp.array([3, 5, 2]), 3)
+    # Row 3 starts episode 2: two padded positions repeat its first state with zero actions.
+    np.testing.assert_array_equal(pad, [[1, 1, 0], [0, 0, 0], [0, 0, 0]])
+    np.testing.assert_allclose(states[0], arrays["observations"][[3, 3, 3]])
+    np.testing.assert_allclose(actions[0, :2], 0.0)
+    np.testing.assert_allclose(actions[0, 2], arrays["actions"][3])
+    np.testing.assert_allclose(states[1], arrays["observations"][[3, 4, 5]])  # never crosses into episode 1
+    np.testing.assert_allclose(actions[2], arrays["actions"][[0, 1, 2]])
+
+
+def tiny_spec(obs_dim=2, act_dim=1, dropout=0.1):
+    return WorldModelSpec(DynamicsSpec(obs_dim, act_dim, 3, 2, 16, 16, dropout), 32)
+
+
+def test_dynamics_shapes_and_horizon_masks():
+    spec = tiny_spec()
+    arrays = flat_arrays([4, 6])
+    traj = make_trajectories(arrays, np.zeros(2, np.float32), np.ones(2, np.float32))
+    model, params = init_dynamics(spec.dynamics, jax.random.PRNGKey(0))
+    states, actions, pad = gather_windows(traj, jnp.array([0, 1]), 3)
+    pred = model.apply(params, states, actions, pad, zero_hidden(spec.dynamics, (2,)))
+    assert pred.delta.shape == (2, 2) and pred.reward.shape == (2,) and pred.hidden.shape == (2, 16)
+    stats = DeltaStats(jnp.zeros(2), jnp.ones(2), jnp.zeros(()), jnp.ones(()))
+    steps = multistep(spec, params, traj, stats, jnp.array([2, 4, 8]), horizon=3)
+    valid = np.stack([np.asarray(v) for _, _, v, _ in steps])  # [h, batch]
+    # Row 2 is episode 0's second-to-last... (rows 0-3): steps 2, 3 valid, 4 is past the end.
+    np.testing.assert_array_equal(valid[:, 0], [1, 1, 0])
+    np.testing.assert_array_equal(valid[:, 1], [1, 1, 1])  # rows 4, 5, 6 in episode 1 (rows 4-9)
+    np.testing.assert_array_equal(valid[:, 2], [1, 1, 0])  # rows 8, 9, then the array's end
+
+
+def toy_linear_system(n_episodes=40, length=50, seed=0):
+    """s' = 0.9 s + 0.5 a (2-d state, 1-d action), r = s_0: learnable by the model."""
+    rng = np.random.default_rng(seed)
+    obs, act, nxt, rew = [], [], [], []
+    for _ in range(n_episodes):
+        s = rng.standard_normal(2)
+        for _ in range(length):
+            a = rng.uniform(-1, 1, 1)
+            s2 = 0.9 * s + 0.5 * np.array([a[0], -a[0]])
+            obs.append(s), act.append(a), nxt.append(s2), rew.append(s[0])
+            s = s2
+    n = n_episodes * length
+    timeouts = np.zeros(n, bool)
+    timeouts[length - 1 :: length] = True
+    return {"observations": np.array(obs, np.float32), "actions": np.array(act, np.float32),
+            "next_observations": np.array(nxt, np.float32), "rewards": np.array(rew, np.float32),
+            "terminals": np.zeros(n, bool), "timeouts": timeouts, "has_next": np.ones(n, np.float32)}
+
+
+def test_multistep_training_learns_a_toy_system():
+    arrays = toy_linear_system()
+    cfg = WorldModelConfig(**{**TINY, "max_epochs": 6, "steps_per_epoch": 100, "lr": 3e-3, "dropout": 0.0})
+    spec_env = env_spec("hopper")
+    spec_env = type(spec_env)("toy", "Toy-v0", 2, 1, 0.0, 1.0)
+    _wm, _spec, report = wm_train.fit(cfg, arrays, spec_env, log=lambda *_: None)
+    first, last = report["epochs"][0]["train_loss"], min(e["val_loss"] for e in report["epochs"])
+    assert last < 0.2 * first
+    assert report["r2_state"][0] > 0.95 and report["r2_reward"][0] > 0.9
+    assert len(report["r2_state"]) == cfg.horizon
+    assert report["r2_state"][0] >= report["r2_state"][-1] - 0.02  # errors compound over the horizon
+
+
+def test_mc_dropout_varies_only_with_dropout_on():
+    arrays = flat_arrays([8])
+    traj = make_trajectories(arrays, np.zeros(2, np.float32), np.ones(2, np.float32))
+    for rate, varies in ((0.5, True), (0.0, False)):
+        spec = tiny_spec(dropout=rate)
+        model, params = init_dynamics(spec.dynamics, jax.random.PRNGKey(0))
+        params = jax.tree.map(lambda x: x + 0.1, params)  # move the zero-initialised head
+        states, actions, pad = gather_windows(traj, jnp.arange(8), 3)
+        h = zero_hidden(spec.dynamics, (8,))
+        passes = jnp.stack([model.apply(params, states, actions, pad, h, deterministic=False,
+                                        rngs={"dropout": jax.random.PRNGKey(k)}).delta for k in range(3)])
+        _, std = spread(passes)
+        if varies:
+            assert bool((std > 1e-4).all())
+        else:
+            np.testing.assert_array_equal(passes[0], passes[1])
+            assert float(std.max()) < 1e-6
+
+
+def test_vae_scores_off_manifold_points_worse():
+    rng = np.random.default_rng(0)
+    u = rng.uniform(-1, 1, (2000, 1))
+    on = np.concatenate([u, 0.5 * u, -u], 1).astype(np.float32)  # a line in 3-d: "s" 2-d, "a" 1-d
+    net = VAE(3, 2, 64)
+    params = net.init(jax.random.PRNGKey(0), jnp.zeros((1, 3)))
+    import optax
+
+    opt = optax.adam(3e-3)
+    state = opt.init(params)
+
+    @jax.jit
+    def step(params, state, key):
+        k1, k2 = jax.random.split(key)
+        x = jnp.asarray(on)[jax.random.randint(k1, (128,), 0, 2000)]
+        loss, grads = jax.value_and_grad(lambda p: vae_loss(net, p, x, k2, 0.5)[0])(params)
+        updates, state = opt.update(grads, state)
+        return optax.apply_updates(params, updates), state, loss
+
+    for k in range(600):
+        params, state, _ = step(params, state, jax.random.PRNGKey(k))
+    off = on + np.array([0.0, 0.8, 0.0], np.float32)  # same s_0 and a, pushed off the line
+    p_on, p_off = negative_elbo(net, params, jnp.asarray(on[:500]), 0.5), negative_elbo(net, params,
+                                                                                         jnp.asarray(off[:500]), 0.5)
+    assert float(jnp.median(p_off)) > 3 * float(jnp.median(p_on))
+    assert float(jnp.mean(p_off > jnp.quantile(p_on, 0.95))) > 0.9
+
+
+def test_manifold_masks_penalty_and_spread_by_hand():
+    p = jnp.array([0.5, 1.0, 1.5, 3.0])
+    accepted, truncate = manifold_masks(p, e_t=1.0, e_max=2.0)
+    np.testing.assert_array_equal(accepted, [True, True, False, False])
+    np.testing.assert_array_equal(truncate, [False, False, False, True])
+    # R / (1 + K max(0, p - l_p)) with K = 2, l_p = 1: off-manifold rewards shrink, on-manifold ones stay.
+    np.testing.assert_allclose(reward_penalty_factor(p, 2.0, 1.0), [1.0, 1.0, 1 / 2.0, 1 / 5.0], rtol=1e-6)
+    samples = jnp.array([[[0.0, 2.0]], [[2.0, 2.0]]])  # 2 samples of 1 candidate, 2 dims
+    var, std = spread(samples)
+    np.testing.assert_allclose(var, [0.5]) and np.testing.assert_allclose(std, [0.5])
+
+
+def test_thresholds_absolute_or_quantile():
+    assert parse_threshold("q0.9") == ("quantile", 0.9) and parse_threshold(2) == ("absolute", 2.0)
+    assert calibrate("q0.5", np.arange(101)) == pytest.approx(50.0) and calibrate("3.5", [1, 2]) == 3.5
+    with pytest.raises(ValueError, match="quantile"):
+        parse_threshold("q1.5")
+    with pytest.raises(ValueError, match="number or a quantile"):
+        parse_threshold("high")
+
+
+def test_world_model_cache_reuses_and_retrains(tmp_path, hopper_random_file, monkeypatch):
+    cfg = WorldModelConfig(**TINY, dataset_paths=[hopper_random_file], cache_dir=str(tmp_path))
+    config = TrainConfig(dataset_path=hopper_random_file, env="hopper")
+    wm, _spec, report, folder = wm_train.world_model_for(config, cfg, log=lambda *_: None)
+    assert (folder / "model.msgpack").exists() and (folder / "report.json").exists()
+    assert set(report) >= {"r2_state", "r2_reward", "epochs", "vae_loss_last", "datasets"}
+
+    def no_training(*args, **kwargs):
+        raise AssertionError("retrained although nothing changed")
+
+    monkeypatch.setattr(wm_train, "fit", no_training)
+    wm2, _, _, folder2 = wm_train.world_model_for(config, cfg, log=lambda *_: None)
+    assert folder2 == folder
+    jax.tree.map(np.testing.assert_array_equal, wm, wm2)
+    monkeypatch.undo()
+    changed = WorldModelConfig(**{**TINY, "dropout": 0.2}, dataset_paths=[hopper_random_file], cache_dir=str(tmp_path))
+    assert wm_train.world_model_for(config, changed, log=lambda *_: None)[3] != folder
+    # The same settings elsewhere (another cache folder) hash alike: the folder is not part of the key.
+    files = [hopper_random_file]
+    assert wm_train.fingerprint(cfg, files, "hopper") == wm_train.fingerprint(
+        WorldModelConfig(**TINY, dataset_paths=files, cache_dir="/elsewhere"), files, "hopper")
+
+
+def test_dynamics_loss_is_finite_and_differentiable():
+    spec = tiny_spec()
+    arrays = flat_arrays([10, 10])
+    traj = make_trajectories(arrays, np.zeros(2, np.float32), np.ones(2, np.float32))
+    _, params = init_dynamics(spec.dynamics, jax.random.PRNGKey(0))
+    stats = DeltaStats(jnp.zeros(2), jnp.ones(2), jnp.zeros(()), jnp.ones(()))
+    loss, grads = jax.value_and_grad(dynamics_loss, argnums=1)(spec, params, traj, stats, jnp.arange(0, 20, 3), 3,
+                                                               jax.random.PRNGKey(1))
+    assert np.isfinite(float(loss)) and all(np.isfinite(g).all() for g in jax.tree.leaves(grads))
