@@ -94,11 +94,17 @@ def world(hopper_random_file, tmp_path_factory):
     return cfg, wm, spec, traj, policy, params
 
 
+_SYNTHESIS = {}
+
+
 def run_synthesis(world, switches, thresholds, key=0):
+    """Synthesis with these switches, compiled once per switch setting (thresholds are traced arguments)."""
     _, wm, spec, traj, policy, params = world
-    fn = jax.jit(lambda k: synthesize(spec, wm, env_spec("hopper"), traj, policy, params, k, thresholds, switches,
-                                      64, 3, 0.1))
-    return jax.device_get(fn(jax.random.PRNGKey(key)))
+    if switches not in _SYNTHESIS:
+        _SYNTHESIS[switches] = jax.jit(lambda k, th: synthesize(spec, wm, env_spec("hopper"), traj, policy, params,
+                                                                 k, th, switches, 64, 3, 0.1))
+    thresholds = Thresholds(*(jnp.float32(x) for x in thresholds))
+    return jax.device_get(_SYNTHESIS[switches](jax.random.PRNGKey(key), thresholds))
 
 
 def test_synthesis_shapes_and_open_thresholds_accept_all_live_candidates(world):
@@ -115,9 +121,10 @@ def test_truncation_at_e_max_stops_rollouts(world):
     assert out.stats["candidates"] == 64 and out.stats["truncated"] == 64 and out.stats["accepted"] == 0
 
 
-def threshold_at_median(world):
+@pytest.fixture(scope="module")
+def median_thresholds(world):
     """Thresholds that each reject about half of the real windows; the penalty starts at p's 10th percentile."""
-    _, wm, spec, traj, _policy, _params = world
+    _, wm, spec, traj, _, _ = world
     from world_model.rollouts import calibration_statistics
 
     stats = jax.device_get(calibration_statistics(spec, wm, traj, jax.random.PRNGKey(5), VettingSwitches(), 512))
@@ -127,8 +134,8 @@ def threshold_at_median(world):
 
 @pytest.mark.parametrize("flag,stat", [("vae", "pass_manifold"), ("sensitivity", "pass_sensitivity"),
                                        ("mc_dropout", "pass_mc")])
-def test_each_filter_flag_switches_off_only_its_filter(world, flag, stat):
-    thresholds = threshold_at_median(world)
+def test_each_filter_flag_switches_off_only_its_filter(world, median_thresholds, flag, stat):
+    thresholds = median_thresholds
     full = run_synthesis(world, VettingSwitches(), thresholds)
     off = run_synthesis(world, VettingSwitches(**{flag: False}), thresholds)
     assert full.stats[stat] < full.stats["candidates"]  # the filter was rejecting something
@@ -141,8 +148,8 @@ def test_each_filter_flag_switches_off_only_its_filter(world, flag, stat):
     assert off.stats["accepted"] > full.stats["accepted"]
 
 
-def test_reward_penalty_flag_changes_rewards_only(world):
-    thresholds = threshold_at_median(world)
+def test_reward_penalty_flag_changes_rewards_only(world, median_thresholds):
+    thresholds = median_thresholds
     full = run_synthesis(world, VettingSwitches(), thresholds)
     off = run_synthesis(world, VettingSwitches(reward_penalty=False), thresholds)
     assert all(off.stats[k] == full.stats[k] for k in ("candidates", "accepted", "pass_manifold", "pass_mc"))
