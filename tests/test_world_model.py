@@ -70,9 +70,10 @@ def test_dynamics_shapes_and_horizon_masks():
     pred = model.apply(params, states, actions, pad, zero_hidden(spec.dynamics, (2,)))
     assert pred.delta.shape == (2, 2) and pred.reward.shape == (2,) and pred.hidden.shape == (2, 16)
     stats = DeltaStats(jnp.zeros(2), jnp.ones(2), jnp.zeros(()), jnp.ones(()))
-    steps = multistep(spec, params, traj, stats, jnp.array([2, 4, 8]), horizon=3)
-    valid = np.stack([np.asarray(v) for _, _, v, _ in steps])  # [h, batch]
-    # Row 2 is episode 0's second-to-last... (rows 0-3): steps 2, 3 valid, 4 is past the end.
+    next_state, reward, valid, _ = multistep(spec, params, traj, stats, jnp.array([2, 4, 8]), horizon=3)
+    assert next_state.shape == (3, 3, 2) and reward.shape == (3, 3)
+    valid = np.asarray(valid)  # [h, batch]
+    # Episode 0 is rows 0-3: from row 2, steps on rows 2 and 3 are valid and row 4 is past its end.
     np.testing.assert_array_equal(valid[:, 0], [1, 1, 0])
     np.testing.assert_array_equal(valid[:, 1], [1, 1, 1])  # rows 4, 5, 6 in episode 1 (rows 4-9)
     np.testing.assert_array_equal(valid[:, 2], [1, 1, 0])  # rows 8, 9, then the array's end

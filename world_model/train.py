@@ -136,47 +136,49 @@ def target_stats(traj: Trajectories, rows: np.ndarray) -> DeltaStats:
 # dynamics training
 
 def multistep(spec: WorldModelSpec, params, traj: Trajectories, stats: DeltaStats, t, horizon: int, key=None):
-    """Autoregressive predictions along the real actions from rows t: per step (next states, rewards, masks).
+    """Autoregressive predictions along the real actions from rows t, stacked over the horizon [H, B, ...]:
+    (next states, rewards, valid masks, target rows).
 
     Step h predicts row t + h's successor from a window whose positions after row t hold the model's own
     predictions. A step is valid while t + h is inside t's episode and has a known successor."""
     model = spec.dynamics_net
     n_rows = traj.rewards.shape[0]
     states, actions, pad = gather_windows(traj, t, spec.dynamics.history)
-    hidden = zero_hidden(spec.dynamics, t.shape)
     end = traj.episode_end[t]
-    outputs = []
-    for h in range(horizon):
+
+    def step(carry, h):
+        states, actions, pad, hidden = carry
         row = jnp.minimum(t + h, n_rows - 1)
         valid = ((t + h) <= end) & (traj.has_next[row] > 0)
         rngs = {} if key is None else {"dropout": jax.random.fold_in(key, h)}
         pred = model.apply(params, states, actions, pad, hidden, deterministic=key is None, rngs=rngs)
         next_state, reward = decode(stats, states[:, -1], pred)
-        outputs.append((next_state, reward, valid.astype(jnp.float32), row))
-        hidden = pred.hidden
         next_action = traj.actions[jnp.minimum(row + 1, n_rows - 1)]
         states, actions, pad = shift_window(states, actions, pad, next_state, next_action)
-    return outputs
+        return (states, actions, pad, pred.hidden), (next_state, reward, valid.astype(jnp.float32), row)
+
+    carry = (states, actions, pad, zero_hidden(spec.dynamics, t.shape))
+    return jax.lax.scan(step, carry, jnp.arange(horizon))[1]
 
 
 def dynamics_loss(spec, params, traj, stats, t, horizon, key):
-    """Sum over the horizon of masked MSE on next states (in delta-std units) and normalised rewards."""
-    total, count = 0.0, None
-    for next_state, reward, valid, row in multistep(spec, params, traj, stats, t, horizon, key):
-        state_err = jnp.mean(((next_state - traj.next_states[row]) / stats.delta_std) ** 2, -1)
-        reward_err = ((reward - traj.rewards[row]) / stats.reward_std) ** 2
-        count = jnp.maximum(valid.sum(), 1.0) if count is None else count
-        total = total + jnp.sum(valid * (state_err + reward_err)) / count
-    return total
+    """Sum over the horizon of masked MSE on next states (in delta-std units) and normalised rewards, divided
+    by the number of valid first steps."""
+    next_state, reward, valid, row = multistep(spec, params, traj, stats, t, horizon, key)
+    state_err = jnp.mean(((next_state - traj.next_states[row]) / stats.delta_std) ** 2, -1)
+    reward_err = ((reward - traj.rewards[row]) / stats.reward_std) ** 2
+    return jnp.sum(valid * (state_err + reward_err)) / jnp.maximum(valid[0].sum(), 1.0)
 
 
 def r2_per_step(spec, params, traj, stats, t, horizon) -> dict:
     """Validation R^2 of next states (averaged over dimensions) and of rewards, per horizon step."""
     report = {"r2_state": [], "r2_reward": [], "mse_state": []}
-    for next_state, reward, valid, row in multistep(spec, params, traj, stats, t, horizon):
-        m = np.asarray(valid) > 0
-        true_s, true_r = np.asarray(traj.next_states[row])[m], np.asarray(traj.rewards[row])[m]
-        pred_s, pred_r = np.asarray(next_state)[m], np.asarray(reward)[m]
+    outputs = jax.device_get(jax.jit(lambda p: multistep(spec, p, traj, stats, t, horizon))(params))
+    next_states, rewards = np.asarray(traj.next_states), np.asarray(traj.rewards)
+    for next_state, reward, valid, row in zip(*outputs):
+        m = valid > 0
+        true_s, true_r = next_states[row][m], rewards[row][m]
+        pred_s, pred_r = next_state[m], reward[m]
         ss_res = ((pred_s - true_s) ** 2).sum(0)
         ss_tot = ((true_s - true_s.mean(0)) ** 2).sum(0) + 1e-12
         report["r2_state"].append(float(np.mean(1 - ss_res / ss_tot)))
