@@ -15,25 +15,14 @@ import time
 
 import jax
 import numpy as np
+from timing import time_epochs
 
 from algorithms import morebrac, rebrac
 from offrl.config import load_config
-from offrl.seeds import seed_keys, vmap_seeds
+from offrl.seeds import seed_keys
 from offrl.training import load_training_data
 from world_model.rollouts import PolicyView, VettingSwitches, synthesize
 from world_model.train import load_trajectories, make_trajectories, world_model_for
-
-
-def time_epochs(init, epoch, config, data, epochs: int) -> float:
-    state = jax.jit(vmap_seeds(init))(seed_keys(config))
-    fn = jax.jit(vmap_seeds(epoch, in_axes=(0, None)), donate_argnums=0)
-    state, info = fn(state, data)
-    jax.block_until_ready(info)
-    tic = time.perf_counter()
-    for _ in range(epochs):
-        state, info = fn(state, data)
-    jax.block_until_ready(info)
-    return (time.perf_counter() - tic) / epochs
 
 
 def main() -> None:
@@ -58,8 +47,9 @@ def main() -> None:
         spec.action_dim)
     mb = morebrac.make_morebrac(config, spec.obs_dim, spec.action_dim, wm_spec, spec, thresholds, normalizer.mean,
                                 normalizer.std)
-    t_rebrac = time_epochs(base.init, base.epoch, config, offline, args.epochs)
-    t_morebrac = time_epochs(mb.init, mb.epoch, config, morebrac.MoReBRACData(offline, traj, wm), args.epochs)
+    t_rebrac = time_epochs(base.init, base.epoch, seed_keys(config), offline, args.epochs)
+    t_morebrac = time_epochs(mb.init, mb.epoch, seed_keys(config), morebrac.MoReBRACData(offline, traj, wm),
+                            args.epochs)
     print("| algorithm | seconds per epoch | updates/s (each seed) | vs ReBRAC |\n|---|---|---|---|")
     for name, t in (("ReBRAC", t_rebrac), ("MoReBRAC", t_morebrac)):
         print(f"| {name} | {t:.3f} | {config.updates_per_epoch / t:,.0f} | {t / t_rebrac:.2f}x |")

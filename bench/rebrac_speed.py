@@ -10,16 +10,15 @@ the same card. Speed does not depend on the data's values, so the dataset is ran
 """
 
 import argparse
-import time
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+from timing import time_epochs
 
 from algorithms.rebrac import ActorCritic, ReBRACParams, make_epoch
 from offrl.datasets import Transitions
 from offrl.replay import sample_uniform
-from offrl.seeds import vmap_seeds
 
 OBS_DIM, ACTION_DIM = 11, 3
 
@@ -59,20 +58,6 @@ def corl_style_epoch(ac: ActorCritic, updates: int):
     return epoch
 
 
-def time_epochs(epoch, ac, seeds: int, data, epochs: int) -> float:
-    """Seconds per epoch of `seeds` vmapped seeds, after a warm-up epoch that compiles."""
-    keys = jax.vmap(jax.random.PRNGKey)(jnp.arange(seeds))
-    state = jax.jit(vmap_seeds(lambda k: ac.init(k, OBS_DIM, ACTION_DIM)))(keys)
-    fn = jax.jit(vmap_seeds(epoch, in_axes=(0, None)), donate_argnums=0)
-    state, info = fn(state, data)
-    jax.block_until_ready(info)
-    tic = time.perf_counter()
-    for _ in range(epochs):
-        state, info = fn(state, data)
-    jax.block_until_ready(info)
-    return (time.perf_counter() - tic) / epochs
-
-
 def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--seeds", type=int, nargs="+", default=[1, 5, 10])
@@ -96,7 +81,8 @@ def main() -> None:
     for name, epoch in variants:
         one = None
         for seeds in args.seeds:
-            seconds = time_epochs(epoch, ac, seeds, data, args.epochs)
+            keys = jax.vmap(jax.random.PRNGKey)(jnp.arange(seeds))
+            seconds = time_epochs(lambda k: ac.init(k, OBS_DIM, ACTION_DIM), epoch, keys, data, args.epochs)
             one = one or (seconds if seeds == args.seeds[0] else None)
             rate = args.updates / seconds
             print(f"| {name} | {seeds} | {rate:,.0f} | {rate * seeds:,.0f} | {seconds / one:.2f}x |", flush=True)

@@ -1,0 +1,20 @@
+"""Timing of jitted, seed-vmapped epochs, shared by the benchmark scripts."""
+
+import time
+
+import jax
+
+from offrl.seeds import vmap_seeds
+
+
+def time_epochs(init, epoch, keys, data, epochs: int) -> float:
+    """Seconds per epoch of len(keys) vmapped seeds, after a warm-up epoch that compiles."""
+    state = jax.jit(vmap_seeds(init))(keys)
+    fn = jax.jit(vmap_seeds(epoch, in_axes=(0, None)), donate_argnums=0)
+    state, info = fn(state, data)
+    jax.block_until_ready(info)
+    tic = time.perf_counter()
+    for _ in range(epochs):
+        state, info = fn(state, data)
+    jax.block_until_ready(info)
+    return (time.perf_counter() - tic) / epochs
