@@ -198,8 +198,16 @@ def test_world_model_cache_reuses_and_retrains(tmp_path, hopper_random_file, mon
     assert wm_train.world_model_for(config, changed, log=lambda *_: None)[3] != folder
     # The same settings elsewhere (another cache folder) hash alike: the folder is not part of the key.
     files = [hopper_random_file]
-    assert wm_train.fingerprint(cfg, files, "hopper") == wm_train.fingerprint(
-        WorldModelConfig(**TINY, dataset_paths=files, cache_dir="/elsewhere"), files, "hopper")
+    before = wm_train.fingerprint(cfg, files, "hopper")
+    assert before == wm_train.fingerprint(WorldModelConfig(**TINY, dataset_paths=files, cache_dir="/elsewhere"),
+                                          files, "hopper")
+    # A rewritten data file (new modification time) is a different training set.
+    import os
+
+    stat = os.stat(hopper_random_file)
+    os.utime(hopper_random_file, (stat.st_atime, stat.st_mtime + 10))
+    assert wm_train.fingerprint(cfg, files, "hopper") != before
+    os.utime(hopper_random_file, (stat.st_atime, stat.st_mtime))
 
 
 def test_dynamics_loss_is_finite_and_differentiable():

@@ -29,7 +29,7 @@ import numpy as np
 import optax
 
 from offrl.config import TrainConfig, load_config
-from offrl.datasets import load_arrays
+from offrl.datasets import load_arrays, resolve_dataset
 from offrl.envs import EnvSpec, parse_dataset_name
 from world_model.dynamics import DeltaStats, DynamicsSpec, decode, init_dynamics, shift_window, zero_hidden
 from world_model.model import WorldModel, WorldModelSpec
@@ -323,12 +323,15 @@ def world_model_for(config: TrainConfig, wm_cfg: WorldModelConfig, log=print):
     pairs = sources(config, wm_cfg)
     env = config.env or (parse_dataset_name(config.dataset)[0].name if config.dataset and not
                          config.dataset.startswith("minari:") else "")
-    arrays, spec_env, files = load_trajectories(pairs, env)
-    folder = Path(wm_cfg.cache_dir).expanduser() / f"{spec_env.name}-{fingerprint(wm_cfg, files, spec_env.name)}"
+    resolved = [resolve_dataset(name, path, env) for name, path in pairs]  # locates files, reads nothing
+    files = [str(path) for path, _ in resolved]
+    env_name = env or next((spec.name for _, spec in resolved if spec is not None), "world")
+    folder = Path(wm_cfg.cache_dir).expanduser() / f"{env_name}-{fingerprint(wm_cfg, files, env_name)}"
     if (folder / "model.msgpack").exists():
         log(f"reusing the world model in {folder}")
         wm, spec, report = load(folder)
         return wm, spec, report, folder
+    arrays, spec_env, files = load_trajectories(pairs, env)
     wm, spec, report = fit(wm_cfg, arrays, spec_env, log)
     report["datasets"] = files
     save(folder, wm, spec, report)
