@@ -17,6 +17,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 
+from offrl.datasets import episode_returns
 from offrl.envs import env_spec, make_env
 from offrl.policies import load_policy
 
@@ -93,11 +94,9 @@ def main(argv=None) -> None:
     args = parser.parse_args(argv)
     path = collect(args.env, args.policy, args.steps, args.out, args.noise, args.workers, args.seed)
     with h5py.File(path, "r") as f:
-        rewards, ends = f["rewards"][()], f["terminals"][()] | f["timeouts"][()]
-    from offrl.datasets import episode_returns
-
-    returns = episode_returns({"rewards": rewards, "terminals": ends, "timeouts": ends})
-    print(f"wrote {path}: {len(rewards)} steps, {len(returns)} episodes, "
+        arrays = {k: f[k][()] for k in ("rewards", "terminals", "timeouts")}
+    returns = episode_returns(arrays)
+    print(f"wrote {path}: {len(arrays['rewards'])} steps, {len(returns)} episodes, "
           f"return {returns.mean():.1f} +/- {returns.std():.1f}")
 
 

@@ -108,10 +108,6 @@ def load_config(config_class: type[C], sections: str | tuple[str, ...], argv: li
     return config
 
 
-def config_dict(config) -> dict:
-    return dataclasses.asdict(config)
-
-
 def dataset_label(config: TrainConfig) -> str:
     """The dataset's name, or the file's stem when only a path is given."""
     return config.dataset or os.path.basename(os.path.normpath(config.dataset_path)).removesuffix(".hdf5")
