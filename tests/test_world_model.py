@@ -219,3 +219,12 @@ def test_dynamics_loss_is_finite_and_differentiable():
     loss, grads = jax.value_and_grad(dynamics_loss, argnums=1)(spec, params, traj, stats, jnp.arange(0, 20, 3), 3,
                                                                jax.random.PRNGKey(1))
     assert np.isfinite(float(loss)) and all(np.isfinite(g).all() for g in jax.tree.leaves(grads))
+
+
+def test_missing_world_model_dataset_says_how_to_use_other_files(tmp_path, monkeypatch):
+    monkeypatch.setenv("D4RL_DATASET_DIR", str(tmp_path))
+    cfg = WorldModelConfig(datasets=["hopper-random-v2"], cache_dir=str(tmp_path))
+    from offrl.datasets import DatasetError
+
+    with pytest.raises(DatasetError, match=r"hopper_random-v2.hdf5.*--world_model.datasets '\[\]'"):
+        wm_train.world_model_for(TrainConfig(dataset="hopper-medium-v2"), cfg, log=lambda *_: None)

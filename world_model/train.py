@@ -29,7 +29,7 @@ import numpy as np
 import optax
 
 from offrl.config import TrainConfig, load_config
-from offrl.datasets import load_arrays, resolve_dataset
+from offrl.datasets import DatasetError, load_arrays, resolve_dataset
 from offrl.envs import EnvSpec, parse_dataset_name
 from world_model.dynamics import DeltaStats, DynamicsSpec, decode, init_dynamics, shift_window, zero_hidden
 from world_model.model import WorldModel, WorldModelSpec
@@ -41,6 +41,7 @@ from world_model.vae import vae_loss
 class WorldModelConfig:
     datasets: list[str] = field(default_factory=list)  # D4RL names; empty: the run's own dataset
     dataset_paths: list[str] = field(default_factory=list)  # files or Minari folders, read besides `datasets`
+    # (to train on files only with a config that lists D4RL names: --world_model.datasets '[]')
     history: int = 10  # n
     lstm_layers: int = 10
     lstm_hidden: int = 128
@@ -323,7 +324,11 @@ def world_model_for(config: TrainConfig, wm_cfg: WorldModelConfig, log=print):
     pairs = sources(config, wm_cfg)
     env = config.env or (parse_dataset_name(config.dataset)[0].name if config.dataset and not
                          config.dataset.startswith("minari:") else "")
-    resolved = [resolve_dataset(name, path, env) for name, path in pairs]  # locates files, reads nothing
+    try:
+        resolved = [resolve_dataset(name, path, env) for name, path in pairs]  # locates files, reads nothing
+    except DatasetError as error:
+        raise DatasetError(f"world model training data ({pairs}): {error} To train it on other files, set "
+                           f"--world_model.datasets '[]' --world_model.dataset_paths '[a.hdf5,b.hdf5]'.") from error
     files = [str(path) for path, _ in resolved]
     env_name = env or next((spec.name for _, spec in resolved if spec is not None), "world")
     folder = Path(wm_cfg.cache_dir).expanduser() / f"{env_name}-{fingerprint(wm_cfg, files, env_name)}"
