@@ -138,12 +138,19 @@ def salient_mask(rewards: jax.Array, accepted: jax.Array, quantile: float) -> ja
     return accepted & ((rewards >= high) | (rewards <= low))
 
 
+def vetting_switches(p: MoReBRACParams, every_check: bool = False) -> VettingSwitches:
+    """The vetting configuration of `p`; `every_check` turns all checks on (for threshold calibration)."""
+    on = lambda flag: every_check or flag
+    return VettingSwitches(on(p.use_vae), on(p.use_sensitivity), on(p.use_mc_dropout),
+                           on(p.use_vae and p.use_reward_penalty), p.perturbations, p.perturbation_sigma,
+                           p.mc_passes, p.K_pen)
+
+
 def make_morebrac(config: MoReBRACConfig, obs_dim: int, action_dim: int, wm_spec, env, thresholds: Thresholds,
                   policy_mean, policy_std) -> Algorithm:
     p, r = config.morebrac, config.rebrac
     ac = ActorCritic.create(r, action_dim)
-    switches = VettingSwitches(p.use_vae, p.use_sensitivity, p.use_mc_dropout, p.use_vae and p.use_reward_penalty,
-                               p.perturbations, p.perturbation_sigma, p.mc_passes, p.K_pen)
+    switches = vetting_switches(p)
     policy = PolicyView(ac.actor.apply, jnp.asarray(policy_mean), jnp.asarray(policy_std))
     if config.updates_per_epoch % p.synth_every:
         raise ValueError(f"updates_per_epoch ({config.updates_per_epoch}) must be a multiple of "
@@ -216,7 +223,7 @@ def make_morebrac(config: MoReBRACConfig, obs_dim: int, action_dim: int, wm_spec
 
 def calibrate_thresholds(p: MoReBRACParams, wm_spec, wm, traj, seed: int) -> tuple[Thresholds, dict]:
     """Resolve quantile thresholds on real windows of the training dataset and say what they became."""
-    switches = VettingSwitches(True, True, True, True, p.perturbations, p.perturbation_sigma, p.mc_passes, p.K_pen)
+    switches = vetting_switches(p, every_check=True)
     stats = jax.jit(lambda k: calibration_statistics(wm_spec, wm, traj, k, switches, p.calibration_windows))(
         jax.random.PRNGKey(seed))
     stats = jax.device_get(stats)

@@ -21,7 +21,7 @@ from algorithms import morebrac, rebrac
 from offrl.config import load_config
 from offrl.seeds import seed_keys
 from offrl.training import load_training_data
-from world_model.rollouts import PolicyView, VettingSwitches, synthesize
+from world_model.rollouts import PolicyView, synthesize
 from world_model.train import load_trajectories, make_trajectories, world_model_for
 
 
@@ -55,8 +55,7 @@ def main() -> None:
         print(f"| {name} | {t:.3f} | {config.updates_per_epoch / t:,.0f} | {t / t_rebrac:.2f}x |")
 
     p = config.morebrac
-    switches = VettingSwitches(p.use_vae, p.use_sensitivity, p.use_mc_dropout, p.use_reward_penalty,
-                               p.perturbations, p.perturbation_sigma, p.mc_passes, p.K_pen)
+    switches = morebrac.vetting_switches(p)
     ac = rebrac.ActorCritic.create(config.rebrac, spec.action_dim)
     params = ac.init(jax.random.PRNGKey(0), spec.obs_dim, spec.action_dim).actor.params
     policy = PolicyView(ac.actor.apply, normalizer.mean, normalizer.std)
