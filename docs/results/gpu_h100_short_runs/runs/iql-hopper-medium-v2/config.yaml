@@ -1,0 +1,33 @@
+dataset: hopper-medium-v2
+dataset_path: /tmp/data/hopper_medium.hdf5
+env: ''
+seed: 0
+num_seeds: 3
+num_devices: 0
+num_epochs: 50
+updates_per_epoch: 1000
+scan_unroll: 1
+eval_every: 5
+eval_episodes: 10
+eval_seed: 0
+normalize_states: true
+output_dir: /tmp/runs
+run_name: iql-hopper-medium-v2
+wandb_mode: disabled
+wandb_project: morebrac
+resume: ''
+iql:
+  actor_lr: 0.0003
+  critic_lr: 0.0003
+  value_lr: 0.0003
+  hidden_dim: 256
+  num_layers: 2
+  num_critics: 2
+  batch_size: 256
+  gamma: 0.99
+  tau: 0.005
+  iql_tau: 0.7
+  beta: 3.0
+  max_weight: 100.0
+  iql_deterministic: true
+  normalize_reward: true

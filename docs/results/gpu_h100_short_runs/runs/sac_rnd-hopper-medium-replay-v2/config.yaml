@@ -1,0 +1,40 @@
+dataset: hopper-medium-replay-v2
+dataset_path: /tmp/data/hopper_mixed.hdf5
+env: ''
+seed: 0
+num_seeds: 3
+num_devices: 0
+num_epochs: 51
+updates_per_epoch: 1000
+scan_unroll: 1
+eval_every: 5
+eval_episodes: 10
+eval_seed: 0
+normalize_states: false
+output_dir: /tmp/runs
+run_name: sac_rnd-hopper-medium-replay-v2
+wandb_mode: disabled
+wandb_project: morebrac
+resume: ''
+sac_rnd:
+  actor_lr: 0.001
+  critic_lr: 0.001
+  alpha_lr: 0.001
+  rnd_lr: 0.0003
+  hidden_dim: 256
+  num_layers: 3
+  num_critics: 2
+  critic_layer_norm: true
+  batch_size: 1024
+  gamma: 0.99
+  tau: 0.005
+  actor_beta: 8.0
+  critic_beta: 8.0
+  init_alpha: 1.0
+  log_std_min: -5.0
+  log_std_max: 2.0
+  rnd_hidden_dim: 256
+  rnd_embedding_dim: 32
+  rnd_num_layers: 3
+  rnd_pretrain_epochs: 1
+  rnd_switch_features: true
