@@ -11,7 +11,8 @@
 # 5. ReBRAC and MoReBRAC, 3 seeds each on the medium dataset (EPOCHS x 1000 updates), then the filter pass rates of
 #    the trained MoReBRAC actor's rollouts.
 # Timings run alone on the GPU; the two training runs of step 5 run one after the other.
-# Status: written from the steps that were tried one by one on CPU; never run end to end, as no GPU was lent yet.
+# Status: steps 1-3 ran on an H100 on 2026-12-15 inside a differently arranged call (its figures are in
+# docs/benchmarks.md); this script as written has not run end to end on a GPU.
 set -euo pipefail
 : "${POLICY:?set POLICY to a SAC policy npz in the npz format of offrl.policies}"
 OUT=${OUT:-gpu_report}; D=${DATA:-$OUT/data}; EPOCHS=${EPOCHS:-1000}; WM_MINUTES=${WM_MINUTES:-5}
