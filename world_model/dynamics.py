@@ -14,12 +14,26 @@ only the current state and action (the sensitivity check) re-runs 10 LSTM cells 
 starts at zero at the first step of every training window and of every synthetic rollout, and is carried across
 the horizon's autoregressive steps.
 
+The encoder runs on a wavefront (diagonal) schedule. Cell (layer l, position t) needs only (l - 1, t), its input,
+and (l, t - 1), its recurrent state, so every cell with the same l + t can run at once: a window of n positions
+through L layers takes n + L - 1 sequential steps (19 at the defaults) instead of n * L (100), each step one
+batched matmul over the layers active on that diagonal (a static slice of the stacked parameters) plus the
+input matmul of the layers above the first. Layer 0's input projection for all positions is one matmul up front.
+On an accelerator the encoder is latency-bound (tiny matmuls, one after another), and stage-1 training runs it
+`horizon` times per step plus its backward pass, so the number of sequential steps is what its time follows.
+`last` is a single position, a chain of L cells that cannot overlap; it computes the recurrent products of all
+layers (which do not depend on the new input) in one batched matmul first, so only the input matmuls are
+sequential. The cells compute Flax's `OptimizedLSTMCell` (gates i, f, g, o; the bias on the recurrent side;
+lecun-normal input and per-gate orthogonal recurrent kernels, zero biases) with the layers' parameters stacked
+(`StackedLSTM`); `stack_cell_params` converts parameters saved in the per-cell layout of earlier versions.
+
 With `refinement=False` (MORE's simulator) there is no GRU: the same head reads [dropout(enc_t), coarse_t]
 directly, so the model is the LSTM encoder with an MLP head, and no state is carried between steps.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import NamedTuple
 
@@ -46,42 +60,130 @@ class Prediction(NamedTuple):
     hidden: jax.Array  # [B, gru_hidden], the GRU state to carry to the next step
 
 
+class LSTMCarry(NamedTuple):
+    """The carries of all layers, stacked: [L, *batch, H] each."""
+
+    c: jax.Array
+    h: jax.Array
+
+
+def _per_gate_orthogonal(key, shape, dtype=jnp.float32):
+    """[L, H, 4H]: an independent orthogonal [H, H] block per layer and gate, as each of `OptimizedLSTMCell`'s
+    h{i,f,g,o} Dense kernels gets from its own `orthogonal()` initialiser."""
+    layers, hidden, gates = shape
+    blocks = jax.vmap(lambda k: nn.initializers.orthogonal()(k, (hidden, hidden), dtype))(
+        jax.random.split(key, layers * 4))
+    return blocks.reshape(layers, 4, hidden, hidden).transpose(0, 2, 1, 3).reshape(layers, hidden, gates)
+
+
+def _cell(pre, c):
+    """`OptimizedLSTMCell`'s update from the pre-activations [..., 4H] (gates i, f, g, o) and the memory."""
+    i, f, g, o = jnp.split(pre, 4, -1)
+    c = nn.sigmoid(f) * c + nn.sigmoid(i) * jnp.tanh(g)
+    return c, nn.sigmoid(o) * jnp.tanh(c)
+
+
+class StackedLSTM(nn.Module):
+    """L stacked LSTM layers with stacked parameters; the cells are Flax's `OptimizedLSTMCell`.
+
+    input_kernel [in, 4H] (layer 0), hidden_kernel [L - 1, H, 4H] (the inputs of layers 1..L-1; absent for L = 1),
+    recurrent_kernel [L, H, 4H], bias [L, 4H] (on the recurrent side); the four gates i, f, g, o side by side in the
+    last axis."""
+
+    features: int  # H
+    layers: int  # L
+    in_features: int
+
+    def setup(self):
+        H, L = self.features, self.layers
+        self.input_kernel = self.param("input_kernel", nn.initializers.lecun_normal(), (self.in_features, 4 * H))
+        self.hidden_kernel = self.param("hidden_kernel", nn.initializers.lecun_normal(batch_axis=(0,)),
+                                        (L - 1, H, 4 * H)) if L > 1 else None
+        self.recurrent_kernel = self.param("recurrent_kernel", _per_gate_orthogonal, (L, H, 4 * H))
+        self.bias = self.param("bias", nn.initializers.zeros_init(), (L, 4 * H))
+
+    def window(self, xs) -> LSTMCarry:
+        """The carries of every layer after running the positions of xs [*batch, T, in], on the wavefront."""
+        batch, T = xs.shape[:-2], xs.shape[-2]
+        L, H = self.layers, self.features
+        c = h = jnp.zeros((L, math.prod(batch), H), xs.dtype)
+        if T == 0:
+            return LSTMCarry(c.reshape(L, *batch, H), h.reshape(L, *batch, H))
+        x_proj = jnp.matmul(xs.reshape(-1, T, xs.shape[-1]), self.input_kernel)  # layer 0, all positions [N, T, 4H]
+        for d in range(T + L - 1):
+            lo, hi = max(0, d - T + 1), min(L - 1, d) + 1  # active layers lo..hi-1; layer l is at position d - l
+            # h[l] holds (l, d - l - 1): its own previous position (zero before the first); h[l - 1] holds
+            # (l - 1, d - l): this position's input. Both were written on diagonal d - 1 (or never).
+            pre = jnp.matmul(h[lo:hi], self.recurrent_kernel[lo:hi]) + self.bias[lo:hi, None]
+            inputs = [x_proj[None, :, d]] if lo == 0 else []
+            if hi > 1:
+                above = max(lo, 1)
+                inputs.append(jnp.matmul(h[above - 1:hi - 1], self.hidden_kernel[above - 1:hi - 1]))
+            c_new, h_new = _cell(pre + jnp.concatenate(inputs, 0), c[lo:hi])
+            c = jax.lax.dynamic_update_slice_in_dim(c, c_new, lo, 0)
+            h = jax.lax.dynamic_update_slice_in_dim(h, h_new, lo, 0)
+        return LSTMCarry(c.reshape(L, *batch, H), h.reshape(L, *batch, H))
+
+    def step(self, carry: LSTMCarry, x) -> tuple[LSTMCarry, jax.Array]:
+        """One position x [*batch, in] through all layers from `carry`: (the new carries, the top layer's output)."""
+        L, H = self.layers, self.features
+        batch = x.shape[:-1]
+        c_prev, h_prev = (a.reshape(L, -1, H) for a in carry)
+        # The recurrent side does not depend on x: all layers in one batched matmul, only the inputs are a chain.
+        rec = jnp.matmul(h_prev, self.recurrent_kernel) + self.bias[:, None]
+        out = jnp.matmul(x.reshape(-1, x.shape[-1]), self.input_kernel)
+        cs, hs = [], []
+        for layer in range(L):
+            if layer:
+                out = jnp.matmul(out, self.hidden_kernel[layer - 1])
+            c, out = _cell(rec[layer] + out, c_prev[layer])
+            cs.append(c), hs.append(out)
+        new = LSTMCarry(jnp.stack(cs).reshape(L, *batch, H), jnp.stack(hs).reshape(L, *batch, H))
+        return new, out.reshape(*batch, H)
+
+
+def stack_cell_params(params: dict, layers: int) -> dict:
+    """Dynamics parameters of the per-cell layout (`lstm_0` .. `lstm_{L-1}`, Flax `OptimizedLSTMCell`s) in the
+    stacked layout of `StackedLSTM` (the same numbers, rearranged); a stacked layout is returned as it is."""
+    inner = params["params"]
+    if "lstm_0" not in inner:
+        return params
+    cells = [inner[f"lstm_{i}"] for i in range(layers)]
+    cat = lambda cell, side, leaf: jnp.concatenate([jnp.asarray(cell[f"{side}{g}"][leaf]) for g in "ifgo"], -1)
+    stacked = {"input_kernel": cat(cells[0], "i", "kernel"),
+               "recurrent_kernel": jnp.stack([cat(cell, "h", "kernel") for cell in cells]),
+               "bias": jnp.stack([cat(cell, "h", "bias") for cell in cells])}
+    if layers > 1:
+        stacked["hidden_kernel"] = jnp.stack([cat(cell, "i", "kernel") for cell in cells[1:]])
+    rest = {k: v for k, v in inner.items() if not k.startswith("lstm_")}
+    return {**params, "params": {"lstm": stacked, **rest}}
+
+
 class Dynamics(nn.Module):
     spec: DynamicsSpec
 
     def setup(self):
         s = self.spec
-        self.cells = [nn.OptimizedLSTMCell(s.lstm_hidden, name=f"lstm_{i}") for i in range(s.lstm_layers)]
+        self.lstm = StackedLSTM(s.lstm_hidden, s.lstm_layers, s.obs_dim + s.action_dim + 1)
         self.coarse = nn.Dense(s.obs_dim + 1)
         self.gru = nn.GRUCell(s.gru_hidden)
         self.head_in = nn.Dense(s.gru_hidden)
         self.head_out = nn.Dense(s.obs_dim + 1, kernel_init=nn.initializers.zeros)
         self.drop = nn.Dropout(s.dropout)
 
-    def _zero_carries(self, batch_shape):
-        zeros = jnp.zeros((*batch_shape, self.spec.lstm_hidden))
-        return [(zeros, zeros) for _ in self.cells]
-
-    def _advance(self, carries, x):
-        """Feed one window position through all LSTM layers."""
-        new = []
-        for cell, carry in zip(self.cells, carries):
-            carry, x = cell(carry, x)
-            new.append(carry)
-        return new, x
-
-    def prefix(self, states, actions, pad):
-        """LSTM carries of every layer after the first n - 1 positions of the windows [B, n, ...]."""
+    def prefix(self, states, actions, pad) -> LSTMCarry:
+        """LSTM carries of every layer after the first n - 1 positions of the windows [*batch, n, ...]."""
         x = jnp.concatenate([states, actions, pad[..., None]], -1)
-        carries = self._zero_carries(x.shape[:-2])
-        for i in range(x.shape[-2] - 1):
-            carries, _ = self._advance(carries, x[..., i, :])
-        return carries
+        return self.lstm.window(x[..., :-1, :])
 
-    def last(self, carries, state, action, pad):
+    def last(self, carries: LSTMCarry, state, action, pad):
         """The encoding after the final window position (the current state and action)."""
-        _, out = self._advance(carries, jnp.concatenate([state, action, pad[..., None]], -1))
+        _, out = self.lstm.step(carries, jnp.concatenate([state, action, pad[..., None]], -1))
         return out
+
+    def encode(self, states, actions, pad):
+        """The encoding of whole windows [*batch, n, ...]: one wavefront over all n positions (prefix + last)."""
+        return self.lstm.window(jnp.concatenate([states, actions, pad[..., None]], -1)).h[-1]
 
     def refine(self, hidden, enc, deterministic: bool = True) -> Prediction:
         coarse = self.coarse(enc)
@@ -94,9 +196,7 @@ class Dynamics(nn.Module):
         return Prediction(out[..., :-1], out[..., -1], hidden)
 
     def __call__(self, states, actions, pad, hidden, deterministic: bool = True) -> Prediction:
-        carries = self.prefix(states, actions, pad)
-        enc = self.last(carries, states[..., -1, :], actions[..., -1, :], pad[..., -1])
-        return self.refine(hidden, enc, deterministic)
+        return self.refine(hidden, self.encode(states, actions, pad), deterministic)
 
 
 class DeltaStats(NamedTuple):

@@ -31,7 +31,15 @@ import optax
 from offrl.config import TrainConfig, load_config
 from offrl.datasets import DatasetError, load_arrays, resolve_dataset
 from offrl.envs import EnvSpec, parse_dataset_name
-from world_model.dynamics import DeltaStats, DynamicsSpec, decode, init_dynamics, shift_window, zero_hidden
+from world_model.dynamics import (
+    DeltaStats,
+    DynamicsSpec,
+    decode,
+    init_dynamics,
+    shift_window,
+    stack_cell_params,
+    zero_hidden,
+)
 from world_model.model import WorldModel, WorldModelSpec
 from world_model.sequences import Trajectories, episode_bounds, gather_windows, next_states_of
 from world_model.vae import vae_loss
@@ -323,6 +331,8 @@ def load(folder: Path) -> tuple[WorldModel, WorldModelSpec, dict]:
     template = WorldModel(dyn, vae, jnp.zeros(d.obs_dim), jnp.zeros(d.obs_dim),
                           DeltaStats(jnp.zeros(d.obs_dim), jnp.zeros(d.obs_dim), jnp.zeros(()), jnp.zeros(())))
     state = flax.serialization.msgpack_restore((folder / "model.msgpack").read_bytes())
+    # Models cached before the stacked LSTM parameters hold one OptimizedLSTMCell per layer: same numbers.
+    state["dynamics_params"] = stack_cell_params(state["dynamics_params"], d.lstm_layers)
     wm = flax.serialization.from_state_dict(template, state)
     return wm, spec, json.loads((folder / "report.json").read_text())
 
