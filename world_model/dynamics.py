@@ -229,6 +229,8 @@ def shift_window(states, actions, pad, next_state, next_action):
 def init_dynamics(spec: DynamicsSpec, key: jax.Array):
     model = Dynamics(spec)
     n = spec.history
-    params = model.init({"params": key}, jnp.zeros((1, n, spec.obs_dim)), jnp.zeros((1, n, spec.action_dim)),
-                        jnp.zeros((1, n)), zero_hidden(spec, (1,)))
+    # Jitted: one compiled program instead of many small eager ones (the wavefront's per-diagonal shapes differ);
+    # the same parameters.
+    params = jax.jit(model.init)({"params": key}, jnp.zeros((1, n, spec.obs_dim)), jnp.zeros((1, n, spec.action_dim)),
+                                 jnp.zeros((1, n)), zero_hidden(spec, (1,)))
     return model, params
