@@ -1,6 +1,7 @@
 """The LSTM encoder's wavefront schedule against the per-cell implementation it replaced, in one process.
 
-    PYTHONPATH=. python bench/lstm_wavefront.py [--old-ref main] [--batch 256] [--horizon 5] [--repeats 20] [--candidates 1024]
+    PYTHONPATH=. python bench/lstm_wavefront.py [--old-ref main] [--batch 256] [--horizon 5] [--repeats 20] \
+        [--candidates 1024]
 
 The old `world_model/dynamics.py` is read from git (`git show REF:world_model/dynamics.py`) and loaded as a
 separate module; both run at the default sizes (10-step window, 10 LSTM layers of 128, GRU 512) with hopper's
@@ -9,15 +10,17 @@ shapes on random data (speed does not depend on the values). For each implementa
     train step   jitted value_and_grad of world_model.train.dynamics_loss (batch, horizon; dropout on)
     vetting      jitted world_model.rollouts.candidate_statistics (prefix, last, 10 perturbations, 3 MC passes)
 
-it prints the time to lower and compile, the median run time over `--repeats` calls (old and new interleaved), and
-the number of instructions in the optimised HLO (lines of `compile().as_text()` with ' = ', all computations: a
-proxy for kernel launches, counted once per loop body, so the horizon's scan body is counted once), and of them
-the dots. The old model's parameters are converted (`stack_cell_params`) so both compute the same loss; the
-script prints their difference. Runs on JAX's default backend; the table says which device it used.
+it prints the time to lower and compile (the mean of two compiles, in the order old, new, new, old), the median
+run time over `--repeats` calls (old and new interleaved), and the number of instructions in the optimised HLO
+(lines of `compile().as_text()` with ' = ', all computations: a proxy for kernel launches, counted once per loop
+body, so the horizon's scan body is counted once), and of them the dots. The old model's parameters are converted
+(`stack_cell_params`) so both compute the same function; the script prints their difference. Runs on JAX's
+default backend; the first line says which device it used.
 """
 
 import argparse
 import importlib.util
+import os
 import subprocess
 import sys
 import tempfile
@@ -143,16 +146,19 @@ def main() -> None:
         return run
 
     device = jax.devices()[0]
-    print(f"device: {device.platform} {device.device_kind}, {jax.device_count()} device(s); jax {jax.__version__}; "
-          f"old: {args.old_ref}:world_model/dynamics.py, new: working tree")
+    print(f"device: {device.platform} {device.device_kind}, {jax.device_count()} device(s), {os.cpu_count()} CPU "
+          f"cores; jax {jax.__version__}; old: {args.old_ref}:world_model/dynamics.py, new: working tree")
+    compile_timed(lambda x: jnp.tanh(x @ x), jnp.ones((8, 8)))  # the process's first compile pays start-up costs
     rows_out = []
     workloads = {f"train step (B={args.batch}, H={args.horizon})": (train_step, lambda n: (params[n], t, k_drop)),
                  f"vetting ({args.candidates} candidates)": (vetting, lambda n: (params[n], k_drop))}
     for label, (make, make_args) in workloads.items():
-        compiled, compile_s, fn_args = {}, {}, {}
-        for name in ("old", "new"):
+        compiled, compile_s, fn_args = {}, {"old": [], "new": []}, {}
+        for name in ("old", "new", "new", "old"):  # each twice, in both orders; a fresh function each time
             fn_args[name] = make_args(name)
-            compiled[name], compile_s[name] = compile_timed(make(name), *fn_args[name])
+            compiled[name], seconds = compile_timed(make(name), *fn_args[name])
+            compile_s[name].append(seconds)
+        compile_s = {name: float(np.mean(s)) for name, s in compile_s.items()}
         run_s = time_runs(compiled, fn_args, args.repeats)
         outs = {name: compiled[name](*fn_args[name]) for name in compiled}
         if label.startswith("train"):
@@ -172,7 +178,8 @@ def main() -> None:
         print(f"{label}: {check}")
 
     print()
-    print(f"| workload | impl | compile (s) | run, median of {args.repeats} (ms) | HLO instructions | of them dots |")
+    print(f"| workload | impl | compile, mean of 2 (s) | run, median of {args.repeats} (ms) | HLO instructions "
+          f"| of them dots |")
     print("|---|---|---|---|---|---|")
     for label, name, compile_s, run_s, ops, dots in rows_out:
         print(f"| {label} | {name} | {compile_s:.2f} | {1e3 * run_s:.1f} | {ops} | {dots} |")
