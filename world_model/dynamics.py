@@ -19,11 +19,14 @@ and (l, t - 1), its recurrent state, so every cell with the same l + t can run a
 through L layers takes n + L - 1 sequential steps (19 at the defaults) instead of n * L (100), each step one
 batched matmul over the layers active on that diagonal (a static slice of the stacked parameters) plus the
 input matmul of the layers above the first. Layer 0's input projection for all positions is one matmul up front.
-On an accelerator the encoder is latency-bound (tiny matmuls, one after another), and stage-1 training runs it
-`horizon` times per step plus its backward pass, so the number of sequential steps is what its time follows.
-`last` is a single position, a chain of L cells that cannot overlap; it computes the recurrent products of all
-layers (which do not depend on the new input) in one batched matmul first, so only the input matmuls are
-sequential. The cells compute Flax's `OptimizedLSTMCell` (gates i, f, g, o; the bias on the recurrent side;
+The reason is the GPU: there the per-cell encoder is latency-bound (100 tiny dependent matmul pairs, each a
+kernel launch), and stage-1 training runs it `horizon` times per step plus its backward pass, so its time should
+follow the number of sequential steps and kernels rather than the FLOPs, which are the same. That is the design's
+expectation, not a GPU measurement; on a 2-core CPU, which is not latency-bound, the wavefront compiles a training
+step faster but runs it slower, see `bench/lstm_wavefront.py`. `__call__` runs the whole window as one wavefront
+(n + L - 1 steps); `prefix` runs the first n - 1 positions (n + L - 2 steps). `last` is a single position, a chain
+of L cells that cannot overlap; it computes the recurrent products of all layers (which do not depend on the new
+input) in one batched matmul first, so only the input matmuls are sequential. The cells compute Flax's `OptimizedLSTMCell` (gates i, f, g, o; the bias on the recurrent side;
 lecun-normal input and per-gate orthogonal recurrent kernels, zero biases) with the layers' parameters stacked
 (`StackedLSTM`); `stack_cell_params` converts parameters saved in the per-cell layout of earlier versions.
 
