@@ -1,4 +1,5 @@
-"""The wavefront LSTM encoder against a plain layer-by-layer, position-by-position LSTM with the same parameters."""
+"""The stacked LSTM encoder on both schedules ("layers", "wavefront") against a plain float64 layer-by-layer LSTM
+with the same parameters, and the two schedules against each other."""
 
 import flax.linen as nn
 import jax
@@ -6,9 +7,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from world_model.dynamics import DynamicsSpec, init_dynamics, stack_cell_params
+from world_model.dynamics import LSTM_SCHEDULES, DynamicsSpec, init_dynamics, stack_cell_params
 
 OBS, ACT, HIDDEN = 3, 2, 8
+schedules = pytest.mark.parametrize("schedule", LSTM_SCHEDULES)
 
 
 def sigmoid(x):
@@ -37,8 +39,8 @@ def reference_lstm(lstm: dict, x: np.ndarray):
     return np.stack(cs), np.stack(hs), seq
 
 
-def setup(history, layers, seed=0):
-    spec = DynamicsSpec(OBS, ACT, history, layers, HIDDEN, 16, 0.0)
+def setup(history, layers, seed=0, schedule="layers"):
+    spec = DynamicsSpec(OBS, ACT, history, layers, HIDDEN, 16, 0.0, lstm_schedule=schedule)
     model, params = init_dynamics(spec, jax.random.PRNGKey(seed))
     # Non-zero biases (they start at zero) so the bias path is checked too.
     lstm = params["params"]["lstm"]
@@ -75,9 +77,10 @@ def inputs(states, actions, pad):
     return np.concatenate([states, actions, pad[..., None]], -1)
 
 
+@schedules
 @pytest.mark.parametrize("history, layers", [(10, 10), (3, 2), (4, 6), (1, 3), (5, 1)])
-def test_wavefront_equals_the_layer_by_layer_reference(history, layers):
-    _, model, params = setup(history, layers)
+def test_schedule_equals_the_layer_by_layer_reference(history, layers, schedule):
+    _, model, params = setup(history, layers, schedule=schedule)
     states, actions, pad = windows((7,), history)
     x = inputs(states, actions, pad)
     lstm = params["params"]["lstm"]
@@ -92,8 +95,9 @@ def test_wavefront_equals_the_layer_by_layer_reference(history, layers):
     np.testing.assert_allclose(last, enc_ref, atol=1e-5)
 
 
-def test_call_equals_prefix_then_last_then_refine():
-    spec, model, params = setup(10, 10)
+@schedules
+def test_call_equals_prefix_then_last_then_refine(schedule):
+    spec, model, params = setup(10, 10, schedule=schedule)
     params = jax.tree.map(lambda v: v + 0.05, params)  # move the zero-initialised head
     states, actions, pad = windows((6,), 10)
     hidden = jax.random.normal(jax.random.PRNGKey(3), (6, spec.gru_hidden))
@@ -103,10 +107,11 @@ def test_call_equals_prefix_then_last_then_refine():
     assert full.delta.shape == (6, OBS) and full.reward.shape == (6,) and full.hidden.shape == (6, spec.gru_hidden)
 
 
-def test_leading_batch_dims():
+@schedules
+def test_leading_batch_dims(schedule):
     """No batch, one batch axis, extra leading axes, and the sensitivity check's use: the prefix carries of [B]
     windows closed over by a vmap of `last` over K perturbations of the last position (world_model.rollouts)."""
-    _, model, params = setup(4, 3)
+    _, model, params = setup(4, 3, schedule=schedule)
     lstm = params["params"]["lstm"]
     states, actions, pad = windows((2, 5), 4)
     x = inputs(states, actions, pad)
@@ -134,6 +139,29 @@ def test_leading_batch_dims():
         np.testing.assert_allclose(enc_pert[j], reference_lstm(lstm, x_j)[2][:, -1], atol=1e-5)
 
 
+@pytest.mark.parametrize("history, layers", [(5, 4), (1, 3)])
+def test_the_schedules_agree(history, layers):
+    """Same parameters (init does not depend on the schedule), the same prefix carries, encodings, `last`,
+    predictions of __call__ and gradients of __call__, up to float32 rounding of a different order. (Smaller than
+    the defaults, which the reference test checks for both, to keep the compiles of the gradients short.)"""
+    spec, layers_model, params = setup(history, layers)
+    wave_spec, wave_model, wave_params = setup(history, layers, schedule="wavefront")
+    assert wave_spec.lstm_schedule == "wavefront" and wave_model.spec.lstm_schedule == "wavefront"
+    jax.tree.map(np.testing.assert_array_equal, params, wave_params)
+    params = jax.tree.map(lambda v: v + 0.05, params)  # move the zero-initialised head
+    states, actions, pad = windows((2, 3), history)
+    hidden = jax.random.normal(jax.random.PRNGKey(3), (2, 3, spec.gru_hidden))
+    by_layers = encodings(layers_model, params, states, actions, pad, hidden)
+    on_wavefront = encodings(wave_model, params, states, actions, pad, hidden)
+    jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, atol=1e-5), by_layers, on_wavefront)
+
+    def grads(model):
+        loss = lambda p: sum(jnp.sum(jnp.sin(v)) for v in model.apply(p, states, actions, pad, hidden))
+        return jax.jit(jax.grad(loss))(params)
+
+    jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, atol=1e-4), grads(layers_model), grads(wave_model))
+
+
 def flax_cells(layers, in_features, key):
     """Per-layer Flax OptimizedLSTMCell parameters, the layout before the stacked one."""
     params = {}
@@ -146,9 +174,10 @@ def flax_cells(layers, in_features, key):
     return params
 
 
-def test_same_function_as_flax_optimized_lstm_cells():
+@schedules
+def test_same_function_as_flax_optimized_lstm_cells(schedule):
     """Per-cell parameters converted by stack_cell_params give what the stacked Flax cells compute."""
-    _, model, params = setup(5, 3)
+    _, model, params = setup(5, 3, schedule=schedule)
     cells = flax_cells(3, OBS + ACT + 1, jax.random.PRNGKey(5))
     old = {"params": {**{k: v for k, v in params["params"].items() if k != "lstm"}, **cells}}
     new = stack_cell_params(old, 3)

@@ -14,21 +14,32 @@ only the current state and action (the sensitivity check) re-runs 10 LSTM cells 
 starts at zero at the first step of every training window and of every synthetic rollout, and is carried across
 the horizon's autoregressive steps.
 
-The encoder runs on a wavefront (diagonal) schedule. Cell (layer l, position t) needs only (l - 1, t), its input,
-and (l, t - 1), its recurrent state, so every cell with the same l + t can run at once: a window of n positions
-through L layers takes n + L - 1 sequential steps (19 at the defaults) instead of n * L (100), each step one
-batched matmul over the layers active on that diagonal (a static slice of the stacked parameters) plus the
-input matmul of the layers above the first. Layer 0's input projection for all positions is one matmul up front.
-The reason is the GPU: there the per-cell encoder is latency-bound (100 tiny dependent matmul pairs, each a
-kernel launch), and stage-1 training runs it `horizon` times per step plus its backward pass, so its time should
+The encoder is L stacked LSTM layers whose parameters are stacked (`StackedLSTM`); its cells compute Flax's
+`OptimizedLSTMCell` (gates i, f, g, o; the bias on the recurrent side; lecun-normal input and per-gate orthogonal
+recurrent kernels, zero biases), and `stack_cell_params` converts parameters saved in the per-cell layout of earlier
+versions. Cell (layer l, position t) needs only (l - 1, t), its input, and (l, t - 1), its recurrent state, so the
+cells can run in two orders, chosen by `DynamicsSpec.lstm_schedule` (`world_model.lstm_schedule`). Both compute the
+same function of the same parameters (up to float32 rounding): the schedule is not part of the trained model.
+
+    "layers" (the default)   position by position, all layers for each position in turn, each cell its own input
+                             and recurrent matmuls: the order of the per-cell encoder this replaced, n * L (100 at
+                             the defaults) dependent cells. `prefix` runs n - 1 positions, `last` and `step` one.
+    "wavefront"              on diagonals: every cell with the same l + t runs at once, so a window of n positions
+                             takes n + L - 1 sequential steps (19) instead of n * L, each one batched matmul over the
+                             layers active on that diagonal (a static slice of the stacked parameters) plus the
+                             input matmul of the layers above the first; layer 0's input projection for all
+                             positions is one matmul up front. `__call__` runs the whole window as one wavefront;
+                             `prefix` the first n - 1 positions (n + L - 2 steps). `last` is a chain of L cells
+                             that cannot overlap; it computes the recurrent products of all layers (which do not
+                             depend on the new input) in one batched matmul first, so only the input matmuls are
+                             sequential.
+
+The wavefront is meant for GPUs: there the per-cell encoder is latency-bound (100 tiny dependent matmul pairs, each
+a kernel launch), and stage-1 training runs it `horizon` times per step plus its backward pass, so its time should
 follow the number of sequential steps and kernels rather than the FLOPs, which are the same. That is the design's
-expectation, not a GPU measurement; on a 2-core CPU, which is not latency-bound, the wavefront compiles a training
-step faster but runs it slower, see `bench/lstm_wavefront.py`. `__call__` runs the whole window as one wavefront
-(n + L - 1 steps); `prefix` runs the first n - 1 positions (n + L - 2 steps). `last` is a single position, a chain
-of L cells that cannot overlap; it computes the recurrent products of all layers (which do not depend on the new
-input) in one batched matmul first, so only the input matmuls are sequential. The cells compute Flax's `OptimizedLSTMCell` (gates i, f, g, o; the bias on the recurrent side;
-lecun-normal input and per-gate orthogonal recurrent kernels, zero biases) with the layers' parameters stacked
-(`StackedLSTM`); `stack_cell_params` converts parameters saved in the per-cell layout of earlier versions.
+expectation, not yet a GPU measurement. On a 2-core CPU, which is not latency-bound, the wavefront compiles a
+training step faster but runs it slower, hence the default; `bench/lstm_wavefront.py` compares the two on any
+device.
 
 With `refinement=False` (MORE's simulator) there is no GRU: the same head reads [dropout(enc_t), coarse_t]
 directly, so the model is the LSTM encoder with an MLP head, and no state is carried between steps.
@@ -44,6 +55,14 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
+LSTM_SCHEDULES = ("layers", "wavefront")
+
+
+def check_schedule(value, field: str) -> None:
+    """A ValueError naming `field` unless `value` is one of LSTM_SCHEDULES."""
+    if value not in LSTM_SCHEDULES:
+        raise ValueError(f"{field} must be one of {', '.join(map(repr, LSTM_SCHEDULES))}, got {value!r}")
+
 
 @dataclass(frozen=True)
 class DynamicsSpec:
@@ -55,6 +74,12 @@ class DynamicsSpec:
     gru_hidden: int = 512
     dropout: float = 0.1
     refinement: bool = True  # False: MORE's LSTM-only simulator (the head reads the encoding, no GRU)
+    # The order in which the encoder's cells run (see the module docstring): "layers" (position by position) or
+    # "wavefront" (diagonals). The same function of the same parameters, so not part of what a model is.
+    lstm_schedule: str = "layers"
+
+    def __post_init__(self):
+        check_schedule(self.lstm_schedule, "DynamicsSpec.lstm_schedule")
 
 
 class Prediction(NamedTuple):
@@ -91,13 +116,15 @@ class StackedLSTM(nn.Module):
 
     input_kernel [in, 4H] (layer 0), hidden_kernel [L - 1, H, 4H] (the inputs of layers 1..L-1; absent for L = 1),
     recurrent_kernel [L, H, 4H], bias [L, 4H] (on the recurrent side); the four gates i, f, g, o side by side in the
-    last axis."""
+    last axis. `schedule` ("layers" or "wavefront") is only the order of the cells: both compute the same."""
 
     features: int  # H
     layers: int  # L
     in_features: int
+    schedule: str = "layers"
 
     def setup(self):
+        check_schedule(self.schedule, "StackedLSTM.schedule")
         H, L = self.features, self.layers
         self.input_kernel = self.param("input_kernel", nn.initializers.lecun_normal(), (self.in_features, 4 * H))
         self.hidden_kernel = self.param("hidden_kernel", nn.initializers.lecun_normal(batch_axis=(0,)),
@@ -106,13 +133,36 @@ class StackedLSTM(nn.Module):
         self.bias = self.param("bias", nn.initializers.zeros_init(), (L, 4 * H))
 
     def window(self, xs) -> LSTMCarry:
-        """The carries of every layer after running the positions of xs [*batch, T, in], on the wavefront."""
+        """The carries of every layer after running the positions of xs [*batch, T, in] from zero carries."""
         batch, T = xs.shape[:-2], xs.shape[-2]
         L, H = self.layers, self.features
         c = h = jnp.zeros((L, math.prod(batch), H), xs.dtype)
-        if T == 0:
-            return LSTMCarry(c.reshape(L, *batch, H), h.reshape(L, *batch, H))
-        x_proj = jnp.matmul(xs.reshape(-1, T, xs.shape[-1]), self.input_kernel)  # layer 0, all positions [N, T, 4H]
+        xs = xs.reshape(math.prod(batch), T, xs.shape[-1])
+        if self.schedule == "wavefront":
+            if T:
+                c, h = self._wavefront(xs, c, h)
+        else:
+            c, h = list(c), list(h)
+            for t in range(T):
+                c, h = self._position(xs[:, t], c, h)
+            c, h = jnp.stack(c), jnp.stack(h)
+        return LSTMCarry(c.reshape(L, *batch, H), h.reshape(L, *batch, H))
+
+    def _position(self, x, c: list, h: list) -> tuple[list, list]:
+        """Schedule "layers": one position x [N, in] through the layers one after the other, each cell its own input and
+        recurrent matmuls (the order of a loop of `OptimizedLSTMCell`s); c, h: the layers' carries [N, H]."""
+        c, h, out = list(c), list(h), x
+        for layer in range(self.layers):
+            kernel = self.input_kernel if layer == 0 else self.hidden_kernel[layer - 1]
+            pre = jnp.matmul(out, kernel) + (jnp.matmul(h[layer], self.recurrent_kernel[layer]) + self.bias[layer])
+            c[layer], h[layer] = _cell(pre, c[layer])
+            out = h[layer]
+        return c, h
+
+    def _wavefront(self, xs, c, h):
+        """Schedule "wavefront": xs [N, T, in] on diagonals l + t = d; c, h: the stacked carries [L, N, H]."""
+        T, L = xs.shape[1], self.layers
+        x_proj = jnp.matmul(xs, self.input_kernel)  # layer 0, all positions [N, T, 4H]
         for d in range(T + L - 1):
             lo, hi = max(0, d - T + 1), min(L - 1, d) + 1  # active layers lo..hi-1; layer l is at position d - l
             # h[l] holds (l, d - l - 1): its own previous position (zero before the first); h[l - 1] holds
@@ -125,24 +175,28 @@ class StackedLSTM(nn.Module):
             c_new, h_new = _cell(pre + jnp.concatenate(inputs, 0), c[lo:hi])
             c = jax.lax.dynamic_update_slice_in_dim(c, c_new, lo, 0)
             h = jax.lax.dynamic_update_slice_in_dim(h, h_new, lo, 0)
-        return LSTMCarry(c.reshape(L, *batch, H), h.reshape(L, *batch, H))
+        return c, h
 
     def step(self, carry: LSTMCarry, x) -> tuple[LSTMCarry, jax.Array]:
         """One position x [*batch, in] through all layers from `carry`: (the new carries, the top layer's output)."""
         L, H = self.layers, self.features
         batch = x.shape[:-1]
         c_prev, h_prev = (a.reshape(L, -1, H) for a in carry)
-        # The recurrent side does not depend on x: all layers in one batched matmul, only the inputs are a chain.
-        rec = jnp.matmul(h_prev, self.recurrent_kernel) + self.bias[:, None]
-        out = jnp.matmul(x.reshape(-1, x.shape[-1]), self.input_kernel)
-        cs, hs = [], []
-        for layer in range(L):
-            if layer:
-                out = jnp.matmul(out, self.hidden_kernel[layer - 1])
-            c, out = _cell(rec[layer] + out, c_prev[layer])
-            cs.append(c), hs.append(out)
+        x = x.reshape(-1, x.shape[-1])
+        if self.schedule == "wavefront":
+            # The recurrent side does not depend on x: all layers in one batched matmul, only the inputs are a chain.
+            rec = jnp.matmul(h_prev, self.recurrent_kernel) + self.bias[:, None]
+            out = jnp.matmul(x, self.input_kernel)
+            cs, hs = [], []
+            for layer in range(L):
+                if layer:
+                    out = jnp.matmul(out, self.hidden_kernel[layer - 1])
+                c, out = _cell(rec[layer] + out, c_prev[layer])
+                cs.append(c), hs.append(out)
+        else:
+            cs, hs = self._position(x, list(c_prev), list(h_prev))
         new = LSTMCarry(jnp.stack(cs).reshape(L, *batch, H), jnp.stack(hs).reshape(L, *batch, H))
-        return new, out.reshape(*batch, H)
+        return new, hs[-1].reshape(*batch, H)
 
 
 def stack_cell_params(params: dict, layers: int) -> dict:
@@ -167,7 +221,7 @@ class Dynamics(nn.Module):
 
     def setup(self):
         s = self.spec
-        self.lstm = StackedLSTM(s.lstm_hidden, s.lstm_layers, s.obs_dim + s.action_dim + 1)
+        self.lstm = StackedLSTM(s.lstm_hidden, s.lstm_layers, s.obs_dim + s.action_dim + 1, s.lstm_schedule)
         self.coarse = nn.Dense(s.obs_dim + 1)
         self.gru = nn.GRUCell(s.gru_hidden)
         self.head_in = nn.Dense(s.gru_hidden)
@@ -185,7 +239,8 @@ class Dynamics(nn.Module):
         return out
 
     def encode(self, states, actions, pad):
-        """The encoding of whole windows [*batch, n, ...]: one wavefront over all n positions (prefix + last)."""
+        """The encoding of whole windows [*batch, n, ...]: all n positions in one `window` (on the wavefront, one
+        diagonal sweep instead of prefix + last)."""
         return self.lstm.window(jnp.concatenate([states, actions, pad[..., None]], -1)).h[-1]
 
     def refine(self, hidden, enc, deterministic: bool = True) -> Prediction:
