@@ -1,5 +1,8 @@
 """The world model: windows, shapes and masks, learning a toy system, MC dropout, the VAE, vetting, the cache."""
 
+import dataclasses
+import json
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -9,7 +12,7 @@ import world_model.train as wm_train
 from offrl.config import TrainConfig
 from offrl.envs import env_spec
 from world_model.dynamics import DeltaStats, DynamicsSpec, init_dynamics, zero_hidden
-from world_model.model import WorldModelSpec
+from world_model.model import WorldModelSpec, predict
 from world_model.sequences import episode_bounds, gather_windows, next_states_of
 from world_model.train import WorldModelConfig, dynamics_loss, make_trajectories, multistep
 from world_model.vae import VAE, negative_elbo, vae_loss
@@ -198,7 +201,7 @@ def test_thresholds_absolute_or_quantile():
 def test_world_model_cache_reuses_and_retrains(tmp_path, hopper_random_file, monkeypatch):
     cfg = WorldModelConfig(**TINY, dataset_paths=[hopper_random_file], cache_dir=str(tmp_path))
     config = TrainConfig(dataset_path=hopper_random_file, env="hopper")
-    wm, _spec, report, folder = wm_train.world_model_for(config, cfg, log=lambda *_: None)
+    wm, spec, report, folder = wm_train.world_model_for(config, cfg, log=lambda *_: None)
     assert (folder / "model.msgpack").exists() and (folder / "report.json").exists()
     assert set(report) >= {"r2_state", "r2_reward", "epochs", "vae_loss_last", "datasets"}
 
@@ -206,9 +209,25 @@ def test_world_model_cache_reuses_and_retrains(tmp_path, hopper_random_file, mon
         raise AssertionError("retrained although nothing changed")
 
     monkeypatch.setattr(wm_train, "fit", no_training)
-    wm2, _, _, folder2 = wm_train.world_model_for(config, cfg, log=lambda *_: None)
+    wm2, spec2, _, folder2 = wm_train.world_model_for(config, cfg, log=lambda *_: None)
     assert folder2 == folder
     jax.tree.map(np.testing.assert_array_equal, wm, wm2)
+    # The LSTM schedule is not part of the model: the cache stores none, the same entry serves another schedule
+    # and runs with the current config's, computing the same predictions.
+    assert spec.dynamics.lstm_schedule == spec2.dynamics.lstm_schedule == "layers"
+    assert "lstm_schedule" not in json.loads((folder / "spec.json").read_text())["dynamics"]
+    wave_cfg = dataclasses.replace(cfg, lstm_schedule="wavefront")
+    wm3, spec3, _, folder3 = wm_train.world_model_for(config, wave_cfg, log=lambda *_: None)
+    assert folder3 == folder and spec3.dynamics.lstm_schedule == "wavefront"
+    assert spec3 == dataclasses.replace(spec2, dynamics=dataclasses.replace(spec2.dynamics, lstm_schedule="wavefront"))
+    jax.tree.map(np.testing.assert_array_equal, wm, wm3)
+    assert wm_train.load(folder, "wavefront")[1] == spec3 and wm_train.load(folder)[1] == spec2
+    states, actions, pad = (jax.random.normal(jax.random.PRNGKey(k), (4, 3, d)) for k, d in ((0, 11), (1, 3), (2, 1)))
+    pad = (pad[..., 0] > 0).astype(jnp.float32)
+    hidden = zero_hidden(spec2.dynamics, (4,))
+    run = jax.jit(predict, static_argnums=0)
+    for a, b in zip(run(spec2, wm2, states, actions, pad, hidden), run(spec3, wm3, states, actions, pad, hidden)):
+        np.testing.assert_allclose(a, b, atol=1e-5)
     monkeypatch.undo()
     changed = WorldModelConfig(**{**TINY, "dropout": 0.2}, dataset_paths=[hopper_random_file], cache_dir=str(tmp_path))
     assert wm_train.world_model_for(config, changed, log=lambda *_: None)[3] != folder
@@ -224,6 +243,26 @@ def test_world_model_cache_reuses_and_retrains(tmp_path, hopper_random_file, mon
     os.utime(hopper_random_file, (stat.st_atime, stat.st_mtime + 10))
     assert wm_train.fingerprint(cfg, files, "hopper") != before
     os.utime(hopper_random_file, (stat.st_atime, stat.st_mtime))
+
+
+def test_lstm_schedule_is_not_in_the_fingerprint_and_is_checked(hopper_random_file):
+    """Configs that differ only in the order of the LSTM's operations train the same model: one cache entry."""
+    files = [hopper_random_file]
+    layers, wavefront = (WorldModelConfig(**TINY, dataset_paths=files, lstm_schedule=s) for s in ("layers",
+                                                                                                   "wavefront"))
+    assert wm_train.fingerprint(layers, files, "hopper") == wm_train.fingerprint(wavefront, files, "hopper")
+    assert wm_train.fingerprint(layers, files, "hopper") != wm_train.fingerprint(
+        dataclasses.replace(layers, lstm_layers=3), files, "hopper")
+    with pytest.raises(ValueError, match=r"world_model.lstm_schedule must be one of 'layers', 'wavefront', got 'diag'"):
+        WorldModelConfig(lstm_schedule="diag")
+    with pytest.raises(ValueError, match=r"DynamicsSpec.lstm_schedule must be one of 'layers', 'wavefront'"):
+        DynamicsSpec(2, 1, lstm_schedule="Wavefront")
+    from offrl.config import ConfigError, load_config
+
+    config = load_config(wm_train.StageOneConfig, ("world_model",), ["--world_model.lstm_schedule", "wavefront"])
+    assert config.world_model.lstm_schedule == "wavefront"
+    with pytest.raises(ConfigError, match="world_model.lstm_schedule must be one of"):
+        load_config(wm_train.StageOneConfig, ("world_model",), ["--world_model.lstm_schedule", "diag"])
 
 
 def test_dynamics_loss_is_finite_and_differentiable():

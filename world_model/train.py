@@ -4,7 +4,8 @@
 
 The simulator learns from every dataset the config's `world_model` section lists (hopper random, medium and
 expert by default), so one model serves all runs on that environment: it is cached under `cache_dir` by a hash of
-its settings and of the files it read (path, size, modification time), and retrained only when those change.
+its settings (all but `cache_dir` and `lstm_schedule`, which do not change the model) and of the files it read
+(path, size, modification time), and retrained only when those change.
 
 Training: sliding windows of `history` steps; `horizon`-step autoregressive rollouts along the real actions (the
 model's own predictions fed back into the window, the GRU state carried, the loss summed over the steps, steps
@@ -34,6 +35,7 @@ from offrl.envs import EnvSpec, parse_dataset_name
 from world_model.dynamics import (
     DeltaStats,
     DynamicsSpec,
+    check_schedule,
     decode,
     init_dynamics,
     shift_window,
@@ -54,6 +56,13 @@ class WorldModelConfig:
     lstm_layers: int = 10
     lstm_hidden: int = 128
     gru_hidden: int = 512
+    # The order of the LSTM encoder's cells, not the model: "layers" (position by position, all layers for each
+    # position in turn) or "wavefront" (diagonals of layer + position: 19 sequential steps instead of 100 at the
+    # defaults). Both compute the same function of the same parameters, so the cache key leaves it out and a cached
+    # model runs with the current value. Two exist because the better one depends on the device: "wavefront" is
+    # meant for GPUs, where the per-cell chain is latency-bound (expected, not yet measured); on a 2-core CPU
+    # bench/lstm_wavefront.py found it slower to run (faster to compile), so "layers" is the default.
+    lstm_schedule: str = "layers"
     refinement: bool = True  # the GRU refinement module; False gives MORE's LSTM-only simulator
     dropout: float = 0.1
     horizon: int = 5  # tau: autoregressive training steps
@@ -75,6 +84,9 @@ class WorldModelConfig:
     vae_lr: float = 1e-3
     seed: int = 0
     cache_dir: str = "~/.cache/morebrac/world_models"
+
+    def __post_init__(self):
+        check_schedule(self.lstm_schedule, "world_model.lstm_schedule")
 
 
 @dataclass
@@ -114,9 +126,13 @@ def load_trajectories(pairs, env: str) -> tuple[dict, EnvSpec, list[str]]:
     return merged, spec, files
 
 
+# Settings that do not change the trained model: where it is cached, and the order of the LSTM's operations.
+NOT_FINGERPRINTED = ("cache_dir", "lstm_schedule")
+
+
 def fingerprint(wm: WorldModelConfig, files: list[str], env: str) -> str:
-    """What a cached model depends on: its settings (not the cache folder) and its files' identities."""
-    settings = {k: v for k, v in dataclasses.asdict(wm).items() if k != "cache_dir"}
+    """What a cached model depends on: its settings (not those in NOT_FINGERPRINTED) and its files' identities."""
+    settings = {k: v for k, v in dataclasses.asdict(wm).items() if k not in NOT_FINGERPRINTED}
     stats = []
     for f in files:
         st = os.stat(f if os.path.isfile(f) else os.path.join(f, "data", "main_data.hdf5"))
@@ -293,7 +309,7 @@ def fit(cfg: WorldModelConfig, arrays: dict, env: EnvSpec, log=print) -> tuple[W
     if len(val_rows) == 0:
         val_rows = train_rows
     dynamics = DynamicsSpec(env.obs_dim, env.action_dim, cfg.history, cfg.lstm_layers, cfg.lstm_hidden, cfg.gru_hidden,
-                            cfg.dropout, cfg.refinement)
+                            cfg.dropout, cfg.refinement, cfg.lstm_schedule)
     spec = WorldModelSpec(dynamics, cfg.vae_hidden, cfg.vae_latent, cfg.vae_kl_weight)
     stats = target_stats(traj, train_rows)
     key_dyn, key_vae = jax.random.split(jax.random.PRNGKey(cfg.seed))
@@ -305,6 +321,7 @@ def fit(cfg: WorldModelConfig, arrays: dict, env: EnvSpec, log=print) -> tuple[W
     report = {"env": env.gym_id, "train_rows": len(train_rows), "val_rows": len(val_rows),
               "best_epoch": best_epoch, "epochs": history, **r2, **vae_report,
               "dynamics_seconds": dyn_seconds, "total_seconds": time.perf_counter() - tic,
+              "lstm_schedule": cfg.lstm_schedule,  # of training (the times depend on it, the model does not)
               "device": jax.devices()[0].device_kind}
     log(f"  validation R^2 per horizon step: states {np.round(r2['r2_state'], 3).tolist()}, "
         f"rewards {np.round(r2['r2_reward'], 3).tolist()}")
@@ -316,15 +333,20 @@ def fit(cfg: WorldModelConfig, arrays: dict, env: EnvSpec, log=print) -> tuple[W
 def save(folder: Path, wm: WorldModel, spec: WorldModelSpec, report: dict) -> None:
     folder.mkdir(parents=True, exist_ok=True)
     (folder / "report.json").write_text(json.dumps(report, indent=2))
-    (folder / "spec.json").write_text(json.dumps(dataclasses.asdict(spec)))
+    raw = dataclasses.asdict(spec)
+    raw["dynamics"].pop("lstm_schedule")  # not part of the model: `load` takes the current config's
+    (folder / "spec.json").write_text(json.dumps(raw))
     tmp = folder / "model.msgpack.tmp"
     tmp.write_bytes(flax.serialization.msgpack_serialize(flax.serialization.to_state_dict(wm)))
     os.replace(tmp, folder / "model.msgpack")
 
 
-def load(folder: Path) -> tuple[WorldModel, WorldModelSpec, dict]:
+def load(folder: Path, lstm_schedule: str = "layers") -> tuple[WorldModel, WorldModelSpec, dict]:
+    """The cached model in `folder`, its spec set to run the LSTM on `lstm_schedule` (the cache does not store
+    one: any schedule computes the same model)."""
     raw = json.loads((folder / "spec.json").read_text())
-    spec = WorldModelSpec(DynamicsSpec(**raw.pop("dynamics")), **raw)
+    dynamics = {k: v for k, v in raw.pop("dynamics").items() if k != "lstm_schedule"}
+    spec = WorldModelSpec(DynamicsSpec(**dynamics, lstm_schedule=lstm_schedule), **raw)
     _, dyn = init_dynamics(spec.dynamics, jax.random.PRNGKey(0))
     vae = spec.vae_net.init(jax.random.PRNGKey(0), jnp.zeros((1, spec.vae_net.input_dim)))
     d = spec.dynamics
@@ -352,7 +374,7 @@ def world_model_for(config: TrainConfig, wm_cfg: WorldModelConfig, log=print):
     folder = Path(wm_cfg.cache_dir).expanduser() / f"{env_name}-{fingerprint(wm_cfg, files, env_name)}"
     if (folder / "model.msgpack").exists():
         log(f"reusing the world model in {folder}")
-        wm, spec, report = load(folder)
+        wm, spec, report = load(folder, wm_cfg.lstm_schedule)
         return wm, spec, report, folder
     arrays, spec_env, files = load_trajectories(pairs, env)
     wm, spec, report = fit(wm_cfg, arrays, spec_env, log)
