@@ -1,67 +1,41 @@
-"""The LSTM encoder's wavefront schedule against the per-cell implementation it replaced, in one process.
+"""The LSTM encoder's two schedules, "layers" and "wavefront" (`world_model.lstm_schedule`), in one process.
 
-    PYTHONPATH=. python bench/lstm_wavefront.py [--old-ref main] [--batch 256] [--horizon 5] [--repeats 20] \
-        [--candidates 1024]
+    PYTHONPATH=. python bench/lstm_wavefront.py [--repeats 10] [--batch 256] [--horizon 5] [--candidates 1024]
 
-The old `world_model/dynamics.py` is read from git (`git show REF:world_model/dynamics.py`) and loaded as a
-separate module; both run at the default sizes (10-step window, 10 LSTM layers of 128, GRU 512) with hopper's
-shapes on random data (speed does not depend on the values). For each implementation and each workload:
+Both schedules compute the same function of the same parameters (see world_model/dynamics.py); only the order of
+the operations differs, so which one is faster is a property of the device. Needs only the repository's files (no
+git). Default sizes (10-step window, 10 LSTM layers of 128, GRU 512) with hopper's shapes on random data (speed
+does not depend on the values); both schedules get the same parameters. For each workload:
 
     train step   jitted value_and_grad of world_model.train.dynamics_loss (batch, horizon; dropout on)
     vetting      jitted world_model.rollouts.candidate_statistics (prefix, last, 10 perturbations, 3 MC passes)
 
-it prints the time to lower and compile (the mean of two compiles, in the order old, new, new, old), the median
-run time over `--repeats` calls (old and new interleaved), and the number of instructions in the optimised HLO
-(lines of `compile().as_text()` with ' = ', all computations: a proxy for kernel launches, counted once per loop
-body, so the horizon's scan body is counted once), and of them the dots. The old model's parameters are converted
-(`stack_cell_params`) so both compute the same function; the script prints their difference. Runs on JAX's
-default backend; the first line says which device it used.
+it prints the time to lower and compile (the mean of two compiles, in the order layers, wavefront, wavefront,
+layers, after a warm-up compile of something small: the process's first compile pays start-up costs), the median
+run time over `--repeats` calls (the schedules take turns, one call each per round, after one warm-up call each),
+and the number of instructions in the optimised HLO (lines of `compile().as_text()` with ' = ', all computations:
+a proxy for kernel launches, counted once per loop body, so the horizon's scan body is counted once), and of them
+the dots; then the ratios wavefront / layers, and how far apart the two schedules' outputs are. Runs on JAX's
+default backend; the first line names the device (`jax.devices()[0].device_kind`). The default (10 repeats) takes
+about 3 minutes on a 2-core CPU, most of it compiling.
 """
 
 import argparse
-import importlib.util
 import os
-import subprocess
-import sys
-import tempfile
 import time
-from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from world_model.dynamics import DeltaStats, DynamicsSpec, init_dynamics, stack_cell_params, zero_hidden
+from world_model.dynamics import LSTM_SCHEDULES, DeltaStats, DynamicsSpec, init_dynamics, zero_hidden
 from world_model.model import WorldModel, WorldModelSpec
 from world_model.rollouts import VettingSwitches, candidate_statistics
 from world_model.sequences import gather_windows
 from world_model.train import dynamics_loss, make_trajectories
 
 OBS_DIM, ACTION_DIM = 11, 3
-ROOT = Path(__file__).resolve().parent.parent
-
-
-def load_old(ref: str):
-    source = subprocess.run(["git", "show", f"{ref}:world_model/dynamics.py"], cwd=ROOT, check=True,
-                            capture_output=True, text=True).stdout
-    path = Path(tempfile.mkdtemp()) / "old_dynamics.py"
-    path.write_text(source)
-    spec = importlib.util.spec_from_file_location("old_dynamics", path)
-    module = importlib.util.module_from_spec(spec)
-    sys.modules["old_dynamics"] = module
-    spec.loader.exec_module(module)
-    return module
-
-
-def make_old_spec(old):
-    class OldSpec(WorldModelSpec):
-        """The world-model spec with the old per-cell Dynamics as its network."""
-
-        @property
-        def dynamics_net(self):
-            return old.Dynamics(self.dynamics)
-
-    return OldSpec
+BASE, OTHER = LSTM_SCHEDULES  # "layers", "wavefront": the ratios are OTHER / BASE
 
 
 def random_trajectories(rows=20_000, episode=1000):
@@ -87,41 +61,37 @@ def compile_timed(fn, *args):
     return compiled, time.perf_counter() - tic
 
 
-def time_runs(compiled_by_name: dict, args_by_name: dict, repeats: int) -> dict:
-    """Median seconds per call; the implementations take turns, one call each per round."""
+def time_runs(compiled_by_name: dict, args: tuple, repeats: int) -> tuple[dict, dict]:
+    """Median seconds per call, the schedules taking turns, one call each per round; and the warm-up calls'
+    outputs."""
     times = {name: [] for name in compiled_by_name}
-    for name, compiled in compiled_by_name.items():  # warm-up
-        jax.block_until_ready(compiled(*args_by_name[name]))
+    outs = {name: jax.block_until_ready(compiled(*args)) for name, compiled in compiled_by_name.items()}
     for _ in range(repeats):
         for name, compiled in compiled_by_name.items():
             tic = time.perf_counter()
-            jax.block_until_ready(compiled(*args_by_name[name]))
+            jax.block_until_ready(compiled(*args))
             times[name].append(time.perf_counter() - tic)
-    return {name: float(np.median(t)) for name, t in times.items()}
+    return {name: float(np.median(t)) for name, t in times.items()}, outs
+
+
+def max_abs_diff(a, b) -> float:
+    return max(float(jnp.abs(x - y).max()) for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)))
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser()
-    parser.add_argument("--old-ref", default="main")
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--repeats", type=int, default=10, help="timed calls per schedule and workload")
     parser.add_argument("--batch", type=int, default=256)
     parser.add_argument("--horizon", type=int, default=5)
-    parser.add_argument("--repeats", type=int, default=20)
     parser.add_argument("--candidates", type=int, default=1024)
     args = parser.parse_args()
 
-    old = load_old(args.old_ref)
-    dyn = DynamicsSpec(OBS_DIM, ACTION_DIM)  # default sizes
-    specs = {"old": make_old_spec(old)(dyn), "new": WorldModelSpec(dyn)}
+    specs = {s: WorldModelSpec(DynamicsSpec(OBS_DIM, ACTION_DIM, lstm_schedule=s)) for s in LSTM_SCHEDULES}
+    dyn = specs[BASE].dynamics  # default sizes
     traj = random_trajectories()
     stats = DeltaStats(jnp.zeros(OBS_DIM), jnp.ones(OBS_DIM), jnp.zeros(()), jnp.ones(()))
-    key = jax.random.PRNGKey(0)
-    _, old_params = old.init_dynamics(dyn, key)
-    old_params = jax.tree.map(lambda v: v + 0.01, old_params)  # move the zero-initialised head and biases
-    params = {"old": old_params, "new": stack_cell_params(old_params, dyn.lstm_layers)}
-    # Same parameters in the new layout: the new encoder must compute the same loss and gradients.
-    _, new_template = init_dynamics(dyn, key)
-    assert jax.tree.structure(params["new"]) == jax.tree.structure(new_template)
-
+    _, params = init_dynamics(dyn, jax.random.PRNGKey(0))  # the same for every schedule
+    params = jax.tree.map(lambda v: v + 0.01, params)  # move the zero-initialised head and biases
     t = jax.random.randint(jax.random.PRNGKey(1), (args.batch,), 0, traj.rewards.shape[0])
     k_drop = jax.random.PRNGKey(2)
 
@@ -129,8 +99,8 @@ def main() -> None:
         spec = specs[name]
         return lambda p, t, k: jax.value_and_grad(dynamics_loss, argnums=1)(spec, p, traj, stats, t, args.horizon, k)
 
-    vae_spec = specs["new"]
-    vae = vae_spec.vae_net.init(jax.random.PRNGKey(3), jnp.zeros((1, vae_spec.vae_net.input_dim)))
+    vae_net = specs[BASE].vae_net
+    vae = vae_net.init(jax.random.PRNGKey(3), jnp.zeros((1, vae_net.input_dim)))
     z = jnp.zeros(OBS_DIM)
     rows = jax.random.randint(jax.random.PRNGKey(4), (args.candidates,), 0, traj.rewards.shape[0])
     windows = gather_windows(traj, rows, dyn.history)
@@ -146,50 +116,46 @@ def main() -> None:
         return run
 
     device = jax.devices()[0]
-    print(f"device: {device.platform} {device.device_kind}, {jax.device_count()} device(s), {os.cpu_count()} CPU "
-          f"cores; jax {jax.__version__}; old: {args.old_ref}:world_model/dynamics.py, new: working tree")
+    print(f"device: {device.device_kind} ({device.platform}), {jax.device_count()} device(s), {os.cpu_count()} CPU "
+          f"cores; jax {jax.__version__}; {args.repeats} timed calls per schedule and workload")
     compile_timed(lambda x: jnp.tanh(x @ x), jnp.ones((8, 8)))  # the process's first compile pays start-up costs
     rows_out = []
-    workloads = {f"train step (B={args.batch}, H={args.horizon})": (train_step, lambda n: (params[n], t, k_drop)),
-                 f"vetting ({args.candidates} candidates)": (vetting, lambda n: (params[n], k_drop))}
-    for label, (make, make_args) in workloads.items():
-        compiled, compile_s, fn_args = {}, {"old": [], "new": []}, {}
-        for name in ("old", "new", "new", "old"):  # each twice, in both orders; a fresh function each time
-            fn_args[name] = make_args(name)
-            compiled[name], seconds = compile_timed(make(name), *fn_args[name])
+    workloads = {f"train step (B={args.batch}, H={args.horizon})": (train_step, (params, t, k_drop)),
+                 f"vetting ({args.candidates} candidates)": (vetting, (params, k_drop))}
+    for label, (make, fn_args) in workloads.items():
+        compiled, compile_s = {}, {BASE: [], OTHER: []}
+        for name in (BASE, OTHER, OTHER, BASE):  # each twice, in both orders; a fresh function each time
+            compiled[name], seconds = compile_timed(make(name), *fn_args)
             compile_s[name].append(seconds)
-        compile_s = {name: float(np.mean(s)) for name, s in compile_s.items()}
-        run_s = time_runs(compiled, fn_args, args.repeats)
-        outs = {name: compiled[name](*fn_args[name]) for name in compiled}
+        compiled = {name: compiled[name] for name in (BASE, OTHER)}
+        run_s, outs = time_runs(compiled, fn_args, args.repeats)
         if label.startswith("train"):
-            (loss_old, g_old), (loss_new, g_new) = outs["old"], outs["new"]
-            g_old = stack_cell_params(g_old, dyn.lstm_layers)
-            grad_diff = max(float(jnp.abs(a - b).max()) for a, b in zip(jax.tree.leaves(g_old),
-                                                                        jax.tree.leaves(g_new)))
-            grad_max = max(float(jnp.abs(a).max()) for a in jax.tree.leaves(g_old))
-            check = (f"loss old {float(loss_old):.6f} new {float(loss_new):.6f}; max |grad diff| {grad_diff:.2e} "
-                     f"(max |grad| {grad_max:.2e})")
+            (loss_a, grad_a), (loss_b, grad_b) = outs[BASE], outs[OTHER]
+            grad_max = max(float(jnp.abs(g).max()) for g in jax.tree.leaves(grad_a))
+            check = (f"loss {BASE} {float(loss_a):.6f} {OTHER} {float(loss_b):.6f}; max |grad diff| "
+                     f"{max_abs_diff(grad_a, grad_b):.2e} (max |grad| {grad_max:.2e})")
         else:
             check = "max |diff| (delta, sensitivity, mc_std): " + ", ".join(
-                f"{float(jnp.abs(a - b).max()):.2e}" for a, b in zip(outs["old"], outs["new"]))
-        for name in ("old", "new"):
+                f"{max_abs_diff(a, b):.2e}" for a, b in zip(outs[BASE], outs[OTHER]))
+        for name in (BASE, OTHER):
             ops, dots = hlo_counts(compiled[name])
-            rows_out.append((label, name, compile_s[name], run_s[name], ops, dots))
-        print(f"{label}: {check}")
+            rows_out.append((label, name, float(np.mean(compile_s[name])), run_s[name], ops, dots))
+        print(f"{label}: {check}", flush=True)
 
     print()
-    print(f"| workload | impl | compile, mean of 2 (s) | run, median of {args.repeats} (ms) | HLO instructions "
+    print(f"| workload | schedule | compile, mean of 2 (s) | run, median of {args.repeats} (ms) | HLO instructions "
           f"| of them dots |")
     print("|---|---|---|---|---|---|")
     for label, name, compile_s, run_s, ops, dots in rows_out:
         print(f"| {label} | {name} | {compile_s:.2f} | {1e3 * run_s:.1f} | {ops} | {dots} |")
     print()
     by = {(label, name): (c, r, o, d) for label, name, c, r, o, d in rows_out}
-    print("| workload | compile new/old | run new/old | HLO instructions new/old | dots new/old |")
+    print(f"| workload | compile {OTHER}/{BASE} | run {OTHER}/{BASE} | HLO instructions {OTHER}/{BASE} "
+          f"| dots {OTHER}/{BASE} |")
     print("|---|---|---|---|---|")
     for label in workloads:
-        o, n = by[(label, "old")], by[(label, "new")]
-        print(f"| {label} | {n[0] / o[0]:.2f} | {n[1] / o[1]:.2f} | {n[2] / o[2]:.2f} | {n[3] / o[3]:.2f} |")
+        a, b = by[(label, BASE)], by[(label, OTHER)]
+        print(f"| {label} | {b[0] / a[0]:.2f} | {b[1] / a[1]:.2f} | {b[2] / a[2]:.2f} | {b[3] / a[3]:.2f} |")
 
 
 if __name__ == "__main__":
