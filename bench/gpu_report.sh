@@ -5,6 +5,8 @@
 #
 # 1. hopper datasets from the collector (random; "medium" from the SAC policy; "mixed": the policy with noise 0.3)
 #    collected on the CPUs while the GPU runs the ReBRAC speed table (1, 5, 10 seeds; CORL's loop; unroll 1 and 4);
+#    then, alone: kernels per ReBRAC update and per-leaf vs flat Adam (bench/profile_rebrac.py), and the LSTM
+#    encoder's two schedules (bench/lstm_wavefront.py: pick world_model.lstm_schedule by its run-time ratio);
 # 2. stage 1 on the three datasets (report.json: time, R^2 per horizon step);
 # 3. MoReBRAC's wall-clock against ReBRAC and candidates vetted per second (bench/morebrac_speed.py);
 # 4. per-dataset validation R^2 and filter pass rates (bench/vetting_report.py);
@@ -12,7 +14,8 @@
 #    the trained MoReBRAC actor's rollouts.
 # Timings run alone on the GPU; the two training runs of step 5 run one after the other.
 # Status: steps 1-3 ran on an H100 on 2026-12-15 inside a differently arranged call (its figures are in
-# docs/benchmarks.md); this script as written has not run end to end on a GPU.
+# docs/benchmarks.md); this script as written has not run end to end on a GPU, and neither profile_rebrac.py
+# nor lstm_wavefront.py has run on one.
 set -euo pipefail
 : "${POLICY:?set POLICY to a SAC policy npz in the npz format of offrl.policies}"
 OUT=${OUT:-gpu_report}; D=${DATA:-$OUT/data}; EPOCHS=${EPOCHS:-1000}; WM_MINUTES=${WM_MINUTES:-5}
@@ -24,6 +27,8 @@ collect() { [ -f "$1" ] || python -W ignore -m offrl.collect --env hopper --out 
   collect "$D/hopper_mixed.hdf5" --policy "$POLICY" --noise 0.3 --steps 300000 --workers 4 --seed 2 ) > "$OUT/collect.log" 2>&1 &
 python bench/rebrac_speed.py --seeds 1 5 10 --unroll 1 4 --epochs 3 --baseline | tee "$OUT/bench_rebrac.md"
 wait
+python -W ignore bench/profile_rebrac.py --seeds 1 10 | tee "$OUT/profile_rebrac.md"
+python -W ignore bench/lstm_wavefront.py | tee "$OUT/lstm_schedule.md"
 WM=(--world_model.datasets "[]" --world_model.cache_dir "$OUT/world_models"
     --world_model.dataset_paths "[$D/hopper_random.hdf5,$D/hopper_medium.hdf5,$D/hopper_mixed.hdf5]"
     --world_model.time_limit_minutes "$WM_MINUTES")
