@@ -22,9 +22,9 @@ import jax.numpy as jnp
 import optax
 from jax.profiler import ProfileData
 from rebrac_speed import ACTION_DIM, OBS_DIM, random_dataset
+from timing import warm_epoch
 
 from algorithms.rebrac import ActorCritic, ReBRACParams, make_epoch
-from offrl.seeds import vmap_seeds
 
 
 def device_kernels(trace_dir: str) -> list[tuple[str, float]]:
@@ -45,10 +45,7 @@ def device_kernels(trace_dir: str) -> list[tuple[str, float]]:
 
 def profile(name: str, ac: ActorCritic, seeds: int, updates: int, data, trace_dir: str, top: int) -> None:
     keys = jax.vmap(jax.random.PRNGKey)(jnp.arange(seeds))
-    state = jax.jit(vmap_seeds(lambda k: ac.init(k, OBS_DIM, ACTION_DIM)))(keys)
-    fn = jax.jit(vmap_seeds(make_epoch(ac, updates), in_axes=(0, None)), donate_argnums=0)
-    state, info = fn(state, data)
-    jax.block_until_ready(info)
+    fn, state = warm_epoch(lambda k: ac.init(k, OBS_DIM, ACTION_DIM), make_epoch(ac, updates), keys, data)
     tic = time.perf_counter()
     state, info = fn(state, data)
     jax.block_until_ready(info)

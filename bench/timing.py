@@ -7,12 +7,18 @@ import jax
 from offrl.seeds import vmap_seeds
 
 
-def time_epochs(init, epoch, keys, data, epochs: int) -> float:
-    """Seconds per epoch of len(keys) vmapped seeds, after a warm-up epoch that compiles."""
+def warm_epoch(init, epoch, keys, data):
+    """The jitted epoch of len(keys) vmapped seeds and the state after one warm-up epoch that compiled it."""
     state = jax.jit(vmap_seeds(init))(keys)
     fn = jax.jit(vmap_seeds(epoch, in_axes=(0, None)), donate_argnums=0)
     state, info = fn(state, data)
     jax.block_until_ready(info)
+    return fn, state
+
+
+def time_epochs(init, epoch, keys, data, epochs: int) -> float:
+    """Seconds per epoch of len(keys) vmapped seeds, after a warm-up epoch that compiles."""
+    fn, state = warm_epoch(init, epoch, keys, data)
     tic = time.perf_counter()
     for _ in range(epochs):
         state, info = fn(state, data)
