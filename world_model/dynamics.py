@@ -38,7 +38,7 @@ The wavefront is meant for GPUs: there the per-cell encoder is latency-bound (10
 a kernel launch), and stage-1 training runs it `horizon` times per step plus its backward pass, so its time should
 follow the number of sequential steps and kernels rather than the FLOPs, which are the same. That is the design's
 expectation, not yet a GPU measurement. On a 2-core CPU, which is not latency-bound, the wavefront compiles a
-training step faster (about 0.75x) but runs it slower (about 1.3x), and candidate vetting is slower both to compile
+training step faster (about 0.67x) but runs it slower (1.2-1.3x), and candidate vetting is slower both to compile
 and to run, hence the default; `bench/lstm_wavefront.py` compares the two on any device.
 
 With `refinement=False` (MORE's simulator) there is no GRU: the same head reads [dropout(enc_t), coarse_t]

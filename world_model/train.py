@@ -61,7 +61,7 @@ class WorldModelConfig:
     # defaults). Both compute the same function of the same parameters, so the cache key leaves it out and a cached
     # model runs with the current value. Two exist because the better one depends on the device: "wavefront" is
     # meant for GPUs, where the per-cell chain is latency-bound (expected, not yet measured); on a 2-core CPU
-    # bench/lstm_wavefront.py found it slower to run (a training step about 1.3x), so "layers" is the default.
+    # bench/lstm_wavefront.py found it slower to run (a training step 1.2-1.3x), so "layers" is the default.
     lstm_schedule: str = "layers"
     refinement: bool = True  # the GRU refinement module; False gives MORE's LSTM-only simulator
     dropout: float = 0.1
