@@ -1,0 +1,35 @@
+dataset: hopper-medium-replay-v2
+dataset_path: /tmp/data/hopper_mixed.hdf5
+env: ''
+seed: 0
+num_seeds: 3
+num_devices: 0
+num_epochs: 50
+updates_per_epoch: 1000
+scan_unroll: 1
+eval_every: 5
+eval_episodes: 10
+eval_seed: 0
+normalize_states: true
+output_dir: /tmp/runs
+run_name: rebrac-hopper-medium-replay-v2
+wandb_mode: disabled
+wandb_project: morebrac
+resume: ''
+rebrac:
+  actor_lr: 0.001
+  critic_lr: 0.001
+  hidden_dim: 256
+  num_layers: 3
+  actor_layer_norm: false
+  critic_layer_norm: true
+  num_critics: 2
+  batch_size: 1024
+  gamma: 0.99
+  tau: 0.005
+  policy_noise: 0.2
+  noise_clip: 0.5
+  policy_freq: 2
+  actor_bc_coef: 0.05
+  critic_bc_coef: 0.5
+  normalize_q: true
