@@ -228,7 +228,8 @@ def _spread(cells: list[Cell]) -> str:
         for cell in cells:
             counts.setdefault(value(cell), []).append(cell)
         common = max(counts, key=lambda v: len(counts[v]))
-        others = "; ".join(f"{c.label}: {v:,}" for v, cs in sorted(counts.items()) if v != common for c in cs)
+        others = "; ".join(f"{c.label}: {v:,}" for v, cs in sorted(counts.items()) if v != common
+                           for c in sorted(cs, key=lambda c: c.label))
         parts.append(f"{common:,} {what}" + (f" (except {others})" if others else ""))
     return ", ".join(parts)
 

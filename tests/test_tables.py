@@ -120,6 +120,16 @@ def test_pooled_seeds_give_the_std_over_all_of_them(tmp_path):
     assert updates.tolist() == [200, 400] and scores.shape == (2, 4)
 
 
+def test_the_note_lists_differing_cells_in_the_same_order_whatever_the_folder_order(tmp_path):
+    runs = [write_run(tmp_path, f"{alg}-{d}", alg, [50], d, num_epochs=epochs)
+            for d in ("hopper-medium-v2", "walker2d-medium-v2")
+            for alg, epochs in (("rebrac", 4), ("iql", 4), ("td3_bc", 6))]
+    notes = {main_table(group_cells(find_runs(order))).note for order in (runs, runs[::-1])}
+    assert len(notes) == 1
+    (note,) = notes
+    assert "400 updates (except hopper-medium-v2 / TD3+BC: 600; walker2d-medium-v2 / TD3+BC: 600)" in note
+
+
 def test_refuses_different_datasets_in_one_cell(tmp_path):
     a = write_run(tmp_path, "by-name", "rebrac", [50])
     b = write_run(tmp_path, "by-file", "rebrac", [60], seed=1, dataset="", dataset_path="/data/hopper_medium-v2.hdf5")
