@@ -230,8 +230,8 @@ def make_morebrac(config: MoReBRACConfig, obs_dim: int, action_dim: int, wm_spec
 def calibrate_thresholds(p: MoReBRACParams, wm_spec, wm, traj, seed: int) -> tuple[Thresholds, dict]:
     """Resolve quantile thresholds on real windows of the training dataset and say what they became."""
     switches = vetting_switches(p, every_check=True)
-    stats = jax.jit(lambda k: calibration_statistics(wm_spec, wm, traj, k, switches, p.calibration_windows))(
-        jax.random.PRNGKey(seed))
+    stats = jax.jit(lambda wm, traj, k: calibration_statistics(wm_spec, wm, traj, k, switches, p.calibration_windows))(
+        wm, traj, jax.random.PRNGKey(seed))  # arrays as arguments: closed over, jit would embed them as constants
     stats = jax.device_get(stats)
     thresholds = Thresholds(calibrate(p.E_t, stats["p"]), calibrate(p.E_max, stats["p"]),
                             calibrate(p.S_t, stats["sensitivity"]), calibrate(p.D_t, stats["mc_std"]),

@@ -62,8 +62,11 @@ def main() -> None:
     policy = PolicyView(ac.actor.apply, normalizer.mean, normalizer.std)
     print("\n| rollouts x steps | seconds per round | vetted candidates | candidates/s | accepted |\n|---|---|---|---|---|")
     for b in args.rollouts:
-        fn = jax.jit(lambda key, b=b: synthesize(wm_spec, wm, spec, traj, policy, params, key, thresholds, switches,
-                                                  b, p.rollout_length, p.exploration_noise).stats)
+        # the world model, data and actor as arguments, as in training (closed over, they would be constants)
+        rollout = jax.jit(lambda wm, traj, params, key, b=b: synthesize(
+            wm_spec, wm, spec, traj, policy, params, key, thresholds, switches, b, p.rollout_length,
+            p.exploration_noise).stats)
+        fn = lambda key, rollout=rollout: rollout(wm, traj, params, key)
         jax.block_until_ready(fn(jax.random.PRNGKey(0)))
         tic = time.perf_counter()
         rounds = 5

@@ -89,10 +89,10 @@ def main() -> None:
             layers, mean, std = actor_layers(params), norm.mean, norm.std
         layers = [(jnp.asarray(kernel), jnp.asarray(bias)) for kernel, bias in layers]
         policy = PolicyView(mlp_act, jnp.asarray(mean), jnp.asarray(std))
-        rollout = jax.jit(lambda key, traj=traj, policy=policy, layers=layers, thresholds=thresholds: synthesize(
+        rollout = jax.jit(lambda wm, traj, layers, key, policy=policy, thresholds=thresholds: synthesize(
             wm_spec, wm, env, traj, policy, layers, key, thresholds, switches, args.rollouts, p.rollout_length,
-            p.exploration_noise).stats)
-        stats = rollout(jax.random.PRNGKey(config.seed))
+            p.exploration_noise).stats)  # arrays as arguments: closed over, jit would embed them as constants
+        stats = rollout(wm, traj, layers, jax.random.PRNGKey(config.seed))
         stats = {k: float(v) for k, v in jax.device_get(stats).items()}
         n = max(stats["candidates"], 1.0)
         rows.append((file, len(val), r2, summary, {k: stats[k] / n for k in (

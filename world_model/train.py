@@ -205,7 +205,7 @@ def dynamics_loss(spec, params, traj, stats, t, horizon, key):
 def r2_per_step(spec, params, traj, stats, t, horizon) -> dict:
     """Validation R^2 of next states (averaged over dimensions) and of rewards, per horizon step."""
     report = {"r2_state": [], "r2_reward": [], "mse_state": []}
-    outputs = jax.device_get(jax.jit(lambda p: multistep(spec, p, traj, stats, t, horizon))(params))
+    outputs = jax.device_get(jax.jit(lambda *a: multistep(spec, *a, horizon))(params, traj, stats, t))
     next_states, rewards = np.asarray(traj.next_states), np.asarray(traj.rewards)
     for next_state, reward, valid, row in zip(*outputs):
         m = valid > 0
@@ -229,11 +229,11 @@ def train_dynamics(cfg: WorldModelConfig, spec: WorldModelSpec, traj, stats, tra
     train_rows_dev = jnp.asarray(train_rows)
 
     @jax.jit
-    def epoch(params, opt_state, key):
+    def epoch(params, opt_state, key, traj, stats, rows):  # the data as arguments, not as embedded constants
         def step(carry, key):
             params, opt_state = carry
             k_rows, k_drop = jax.random.split(key)
-            t = train_rows_dev[jax.random.randint(k_rows, (cfg.batch_size,), 0, train_rows_dev.shape[0])]
+            t = rows[jax.random.randint(k_rows, (cfg.batch_size,), 0, rows.shape[0])]
             loss, grads = jax.value_and_grad(dynamics_loss, argnums=1)(spec, params, traj, stats, t, cfg.horizon,
                                                                         k_drop)
             updates, opt_state = optimizer.update(grads, opt_state, params)
@@ -244,15 +244,15 @@ def train_dynamics(cfg: WorldModelConfig, spec: WorldModelSpec, traj, stats, tra
         return params, opt_state, losses.mean()
 
     val_t = jnp.asarray(val_rows[np.random.default_rng(cfg.seed).permutation(len(val_rows))[:cfg.val_windows]])
-    val_loss_fn = jax.jit(lambda p: dynamics_loss(spec, p, traj, stats, val_t, cfg.horizon, None))
+    val_loss_fn = jax.jit(lambda *a: dynamics_loss(spec, *a, cfg.horizon, None))
     opt_state = optimizer.init(params)
     best = (np.inf, params, 0)
     history = []
     tic = time.perf_counter()
     for e in range(1, cfg.max_epochs + 1):
         key, sub = jax.random.split(key)
-        params, opt_state, train_loss = epoch(params, opt_state, sub)
-        val_loss = float(val_loss_fn(params))
+        params, opt_state, train_loss = epoch(params, opt_state, sub, traj, stats, train_rows_dev)
+        val_loss = float(val_loss_fn(params, traj, stats, val_t))
         if not np.isfinite(val_loss):
             raise FloatingPointError(f"world model validation loss became {val_loss} in epoch {e}")
         history.append({"epoch": e, "train_loss": float(train_loss), "val_loss": val_loss})
@@ -276,7 +276,7 @@ def train_vae(cfg: WorldModelConfig, spec: WorldModelSpec, traj, train_rows, key
     x_all = jnp.concatenate([traj.states, traj.actions], -1)
 
     @jax.jit
-    def run(params, opt_state, key):
+    def run(params, opt_state, key, x_all, rows):  # the data as arguments, not as embedded constants
         def step(carry, key):
             params, opt_state = carry
             k_rows, k_z = jax.random.split(key)
@@ -289,7 +289,7 @@ def train_vae(cfg: WorldModelConfig, spec: WorldModelSpec, traj, train_rows, key
         (params, opt_state), losses = jax.lax.scan(step, (params, opt_state), jax.random.split(key, cfg.vae_steps))
         return params, losses
 
-    params, losses = run(params, optimizer.init(params), key)
+    params, losses = run(params, optimizer.init(params), key, x_all, rows)
     losses = np.asarray(losses)
     log(f"  VAE: loss {losses[:100].mean():.3f} -> {losses[-100:].mean():.3f} over {cfg.vae_steps} steps")
     return params, {"vae_loss_first": float(losses[:100].mean()), "vae_loss_last": float(losses[-100:].mean())}
