@@ -97,7 +97,8 @@ def main() -> None:
 
     def train_step(name):
         spec = specs[name]
-        return lambda p, t, k: jax.value_and_grad(dynamics_loss, argnums=1)(spec, p, traj, stats, t, args.horizon, k)
+        return lambda p, t, k, traj, stats: jax.value_and_grad(dynamics_loss, argnums=1)(spec, p, traj, stats, t,
+                                                                                          args.horizon, k)
 
     vae_net = specs[BASE].vae_net
     vae = vae_net.init(jax.random.PRNGKey(3), jnp.zeros((1, vae_net.input_dim)))
@@ -108,7 +109,7 @@ def main() -> None:
     def vetting(name):
         spec = specs[name]
 
-        def run(p, k):
+        def run(p, k, vae, windows):
             wm = WorldModel(p, vae, z, z + 1, stats)
             c = candidate_statistics(spec, wm, *windows, zero_hidden(dyn, (args.candidates,)), k, VettingSwitches())
             return c["pred"].delta, c["sensitivity"], c["mc_std"]
@@ -120,8 +121,10 @@ def main() -> None:
           f"cores; jax {jax.__version__}; {args.repeats} timed calls per schedule and workload")
     compile_timed(lambda x: jnp.tanh(x @ x), jnp.ones((8, 8)))  # the process's first compile pays start-up costs
     rows_out = []
-    workloads = {f"train step (B={args.batch}, H={args.horizon})": (train_step, (params, t, k_drop)),
-                 f"vetting ({args.candidates} candidates)": (vetting, (params, k_drop))}
+    # data and the VAE as arguments, as in training: closed over, jit would embed them as constants (and fold
+    # the VAE's score of constant windows at compile time)
+    workloads = {f"train step (B={args.batch}, H={args.horizon})": (train_step, (params, t, k_drop, traj, stats)),
+                 f"vetting ({args.candidates} candidates)": (vetting, (params, k_drop, vae, windows))}
     for label, (make, fn_args) in workloads.items():
         compiled, compile_s = {}, {BASE: [], OTHER: []}
         for name in (BASE, OTHER, OTHER, BASE):  # each twice, in both orders; a fresh function each time

@@ -66,12 +66,11 @@ def main() -> None:
         rollout = jax.jit(lambda wm, traj, params, key, b=b: synthesize(
             wm_spec, wm, spec, traj, policy, params, key, thresholds, switches, b, p.rollout_length,
             p.exploration_noise).stats)
-        fn = lambda key, rollout=rollout: rollout(wm, traj, params, key)
-        jax.block_until_ready(fn(jax.random.PRNGKey(0)))
+        jax.block_until_ready(rollout(wm, traj, params, jax.random.PRNGKey(0)))
         tic = time.perf_counter()
         rounds = 5
         for k in range(rounds):
-            stats = fn(jax.random.PRNGKey(k + 1))
+            stats = rollout(wm, traj, params, jax.random.PRNGKey(k + 1))
         jax.block_until_ready(stats)
         seconds = (time.perf_counter() - tic) / rounds
         vetted = int(stats["candidates"])
