@@ -220,16 +220,19 @@ def r2_per_step(spec, params, traj, stats, t, horizon) -> dict:
     return report
 
 
-def train_dynamics(cfg: WorldModelConfig, spec: WorldModelSpec, traj, stats, train_rows, val_rows, key, log):
-    _, params = init_dynamics(spec.dynamics, key)
-    total_steps = cfg.max_epochs * cfg.steps_per_epoch
-    schedule = optax.cosine_decay_schedule(cfg.lr, total_steps)
-    optimizer = optax.chain(optax.clip_by_global_norm(cfg.grad_clip),
-                            optax.adamw(schedule, weight_decay=cfg.weight_decay))
-    train_rows_dev = jnp.asarray(train_rows)
+def dynamics_optimizer(cfg: WorldModelConfig) -> optax.GradientTransformation:
+    """AdamW on a cosine schedule over the whole training (max_epochs x steps_per_epoch), gradients clipped."""
+    schedule = optax.cosine_decay_schedule(cfg.lr, cfg.max_epochs * cfg.steps_per_epoch)
+    return optax.chain(optax.clip_by_global_norm(cfg.grad_clip), optax.adamw(schedule, weight_decay=cfg.weight_decay))
+
+
+def make_dynamics_epoch(cfg: WorldModelConfig, spec: WorldModelSpec, optimizer: optax.GradientTransformation):
+    """The jitted epoch: `steps_per_epoch` updates on windows starting at rows drawn uniformly from `rows`.
+    (params, opt_state, key, traj, stats, rows) -> (params, opt_state, mean loss); the data are arguments, not
+    closed over, so that XLA does not embed them as constants."""
 
     @jax.jit
-    def epoch(params, opt_state, key, traj, stats, rows):  # the data as arguments, not as embedded constants
+    def epoch(params, opt_state, key, traj, stats, rows):
         def step(carry, key):
             params, opt_state = carry
             k_rows, k_drop = jax.random.split(key)
@@ -243,6 +246,15 @@ def train_dynamics(cfg: WorldModelConfig, spec: WorldModelSpec, traj, stats, tra
                                                    jax.random.split(key, cfg.steps_per_epoch))
         return params, opt_state, losses.mean()
 
+    return epoch
+
+
+def train_dynamics(cfg: WorldModelConfig, spec: WorldModelSpec, traj, stats, train_rows, val_rows, key, log):
+    _, params = init_dynamics(spec.dynamics, key)
+    optimizer = dynamics_optimizer(cfg)
+    epoch = make_dynamics_epoch(cfg, spec, optimizer)
+    train_rows_dev = jnp.asarray(train_rows)
+
     val_t = jnp.asarray(val_rows[np.random.default_rng(cfg.seed).permutation(len(val_rows))[:cfg.val_windows]])
     val_loss_fn = jax.jit(lambda *a: dynamics_loss(spec, *a, cfg.horizon, None))
     opt_state = optimizer.init(params)
@@ -255,8 +267,9 @@ def train_dynamics(cfg: WorldModelConfig, spec: WorldModelSpec, traj, stats, tra
         val_loss = float(val_loss_fn(params, traj, stats, val_t))
         if not np.isfinite(val_loss):
             raise FloatingPointError(f"world model validation loss became {val_loss} in epoch {e}")
-        history.append({"epoch": e, "train_loss": float(train_loss), "val_loss": val_loss})
-        log(f"  dynamics epoch {e}: train {float(train_loss):.4f}  val {val_loss:.4f}")
+        seconds = time.perf_counter() - tic  # since training began: the first epoch's includes compiling
+        history.append({"epoch": e, "train_loss": float(train_loss), "val_loss": val_loss, "seconds": seconds})
+        log(f"  dynamics epoch {e}: train {float(train_loss):.4f}  val {val_loss:.4f}  ({seconds:.1f} s)")
         if val_loss < best[0]:
             best = (val_loss, params, e)
         elif e - best[2] >= cfg.patience:

@@ -1,0 +1,122 @@
+"""Seconds per stage-1 training step for each LSTM schedule and batch size, timed in one process.
+
+    PYTHONPATH=. python bench/stage1_step.py [--schedules layers wavefront] [--batch 256 2048] [--steps 20]
+        [--repeats 5] [--compile_workers 4]
+
+The step is world_model.train's own jitted epoch (the 5-step autoregressive loss, its gradient, clipping and
+AdamW), run for `--steps` steps per call at the default model sizes with hopper's shapes on random data (speed does
+not depend on the values). Stage 1's time is mostly (compile) + (steps x seconds per step), so this table is what
+one needs to choose `world_model.batch_size`, `steps_per_epoch`, `max_epochs` and `lstm_schedule` for a time
+budget. Printed per variant: compile seconds, median seconds per call over `--repeats` calls (variants take turns,
+after one warm-up call each), milliseconds per step, windows per second, and seconds for 500 steps.
+
+With `--compile_workers N` > 1 the variants are first compiled in N spawned processes that write a temporary
+persistent compilation cache, so the compiles run side by side (they are CPU-bound, and a GPU machine has many
+cores); the timing process then loads each from that cache and times them one after another. The compile column
+is then each worker's time with the others compiling beside it: an upper bound on a lone compile.
+"""
+
+import argparse
+import os
+import tempfile
+import time
+from concurrent.futures import ProcessPoolExecutor
+from multiprocessing import get_context
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from lstm_wavefront import ACTION_DIM, OBS_DIM, random_trajectories
+
+from world_model.dynamics import LSTM_SCHEDULES, DeltaStats, DynamicsSpec, init_dynamics
+from world_model.model import WorldModelSpec
+from world_model.train import WorldModelConfig, dynamics_optimizer, make_dynamics_epoch
+
+
+def use_compilation_cache(folder: str) -> None:
+    jax.config.update("jax_compilation_cache_dir", folder)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+
+
+def variant(schedule: str, batch: int, steps: int):
+    """The jitted epoch of this variant and arguments to call it with."""
+    cfg = WorldModelConfig(batch_size=batch, steps_per_epoch=steps, lstm_schedule=schedule)
+    dyn = DynamicsSpec(OBS_DIM, ACTION_DIM, cfg.history, cfg.lstm_layers, cfg.lstm_hidden, cfg.gru_hidden,
+                       cfg.dropout, cfg.refinement, schedule)
+    spec = WorldModelSpec(dyn)
+    optimizer = dynamics_optimizer(cfg)
+    epoch = make_dynamics_epoch(cfg, spec, optimizer)
+    traj = random_trajectories()
+    _, params = init_dynamics(dyn, jax.random.PRNGKey(0))
+    stats = DeltaStats(jnp.zeros(OBS_DIM), jnp.ones(OBS_DIM), jnp.zeros(()), jnp.ones(()))
+    rows = jnp.arange(traj.rewards.shape[0] - 1, dtype=jnp.int32)
+    return epoch, (params, optimizer.init(params), jax.random.PRNGKey(1), traj, stats, rows)
+
+
+def compile_seconds(schedule: str, batch: int, steps: int, cache: str = "") -> tuple[object, float]:
+    if cache:
+        use_compilation_cache(cache)
+    epoch, args = variant(schedule, batch, steps)
+    tic = time.perf_counter()
+    compiled = epoch.lower(*args).compile()
+    return compiled, time.perf_counter() - tic
+
+
+def compile_in_worker(schedule: str, batch: int, steps: int, cache: str) -> float:
+    return compile_seconds(schedule, batch, steps, cache)[1]
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--schedules", nargs="+", default=list(LSTM_SCHEDULES), choices=LSTM_SCHEDULES)
+    parser.add_argument("--batch", type=int, nargs="+", default=[256, 2048])
+    parser.add_argument("--steps", type=int, default=20, help="training steps per timed call")
+    parser.add_argument("--repeats", type=int, default=5, help="timed calls per variant")
+    parser.add_argument("--compile_workers", type=int, default=1, help="> 1: compile the variants side by side")
+    args = parser.parse_args()
+    variants = [(s, b) for s in args.schedules for b in args.batch]
+    device = jax.devices()[0]
+    print(f"device: {device.device_kind} ({device.platform}), {os.cpu_count()} CPU cores; jax {jax.__version__}; "
+          f"{args.steps} steps per call, median of {args.repeats} calls", flush=True)
+
+    compiled, compile_s = {}, {}
+    if args.compile_workers > 1:
+        cache = tempfile.mkdtemp(prefix="stage1_step_cache_")
+        with ProcessPoolExecutor(args.compile_workers, mp_context=get_context("spawn")) as pool:
+            futures = {v: pool.submit(compile_in_worker, *v, args.steps, cache) for v in variants}
+            compile_s = {v: f.result() for v, f in futures.items()}
+        use_compilation_cache(cache)
+        for v in variants:
+            compiled[v], seconds = compile_seconds(*v, args.steps)
+            print(f"{v[0]}, batch {v[1]}: compiled in a worker in {compile_s[v]:.1f} s, loaded from its cache in "
+                  f"{seconds:.1f} s", flush=True)
+    else:
+        for v in variants:
+            compiled[v], compile_s[v] = compile_seconds(*v, args.steps)
+            print(f"{v[0]}, batch {v[1]}: compiled in {compile_s[v]:.1f} s", flush=True)
+
+    call_args = {v: variant(*v, args.steps)[1] for v in variants}
+    times = {v: [] for v in variants}
+    for v in variants:
+        jax.block_until_ready(compiled[v](*call_args[v]))  # warm-up
+    for _ in range(args.repeats):
+        for v in variants:
+            tic = time.perf_counter()
+            out = compiled[v](*call_args[v])
+            jax.block_until_ready(out)
+            times[v].append(time.perf_counter() - tic)
+            if not np.isfinite(float(out[2])):
+                raise FloatingPointError(f"{v}: the loss is {float(out[2])}")
+
+    print()
+    print("| schedule | batch | trace + compile (s) | ms per step | windows per s | s per 500 steps |")
+    print("|---|--:|--:|--:|--:|--:|")
+    for schedule, batch in variants:
+        step = float(np.median(times[(schedule, batch)])) / args.steps
+        print(f"| {schedule} | {batch} | {compile_s[(schedule, batch)]:.1f} | {1e3 * step:.1f} | {batch / step:,.0f} "
+              f"| {500 * step:.1f} |")
+
+
+if __name__ == "__main__":
+    main()
