@@ -7,8 +7,9 @@ The step is world_model.train's own jitted epoch (the 5-step autoregressive loss
 AdamW), run for `--steps` steps per call at the default model sizes with hopper's shapes on random data (speed does
 not depend on the values). Stage 1's time is mostly (compile) + (steps x seconds per step), so this table is what
 one needs to choose `world_model.batch_size`, `steps_per_epoch`, `max_epochs` and `lstm_schedule` for a time
-budget. Printed per variant: compile seconds, median seconds per call over `--repeats` calls (variants take turns,
-after one warm-up call each), milliseconds per step, windows per second, and seconds for 500 steps.
+budget. Printed per variant: trace + compile seconds, the median seconds per call over `--repeats` calls
+(lstm_wavefront.time_runs: variants take turns, after one warm-up call each), milliseconds per step, windows per
+second, and seconds for 500 steps. Every variant is called with the same inputs.
 
 With `--compile_workers N` > 1 the variants are first compiled in N spawned processes that write a temporary
 persistent compilation cache, so the compiles run side by side (they are CPU-bound, and a GPU machine has many
@@ -19,18 +20,17 @@ is then each worker's time with the others compiling beside it: an upper bound o
 import argparse
 import os
 import tempfile
-import time
 from concurrent.futures import ProcessPoolExecutor
 from multiprocessing import get_context
 
 import jax
 import jax.numpy as jnp
 import numpy as np
-from lstm_wavefront import ACTION_DIM, OBS_DIM, random_trajectories
+from lstm_wavefront import ACTION_DIM, OBS_DIM, compile_timed, random_trajectories, time_runs
 
-from world_model.dynamics import LSTM_SCHEDULES, DeltaStats, DynamicsSpec, init_dynamics
+from world_model.dynamics import LSTM_SCHEDULES, DeltaStats, init_dynamics
 from world_model.model import WorldModelSpec
-from world_model.train import WorldModelConfig, dynamics_optimizer, make_dynamics_epoch
+from world_model.train import WorldModelConfig, dynamics_optimizer, dynamics_spec, make_dynamics_epoch
 
 
 def use_compilation_cache(folder: str) -> None:
@@ -39,32 +39,31 @@ def use_compilation_cache(folder: str) -> None:
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
 
 
-def variant(schedule: str, batch: int, steps: int):
-    """The jitted epoch of this variant and arguments to call it with."""
-    cfg = WorldModelConfig(batch_size=batch, steps_per_epoch=steps, lstm_schedule=schedule)
-    dyn = DynamicsSpec(OBS_DIM, ACTION_DIM, cfg.history, cfg.lstm_layers, cfg.lstm_hidden, cfg.gru_hidden,
-                       cfg.dropout, cfg.refinement, schedule)
-    spec = WorldModelSpec(dyn)
-    optimizer = dynamics_optimizer(cfg)
-    epoch = make_dynamics_epoch(cfg, spec, optimizer)
+def config(schedule: str, batch: int, steps: int) -> WorldModelConfig:
+    return WorldModelConfig(batch_size=batch, steps_per_epoch=steps, lstm_schedule=schedule)
+
+
+def epoch_inputs(steps: int) -> tuple:
+    """(params, opt_state, key, traj, stats, rows): the same for every variant (neither the parameters nor the
+    optimizer's state depend on the schedule or the batch size)."""
+    cfg = config(LSTM_SCHEDULES[0], 1, steps)
+    _, params = init_dynamics(dynamics_spec(cfg, OBS_DIM, ACTION_DIM), jax.random.PRNGKey(0))
     traj = random_trajectories()
-    _, params = init_dynamics(dyn, jax.random.PRNGKey(0))
     stats = DeltaStats(jnp.zeros(OBS_DIM), jnp.ones(OBS_DIM), jnp.zeros(()), jnp.ones(()))
     rows = jnp.arange(traj.rewards.shape[0] - 1, dtype=jnp.int32)
-    return epoch, (params, optimizer.init(params), jax.random.PRNGKey(1), traj, stats, rows)
+    return params, dynamics_optimizer(cfg).init(params), jax.random.PRNGKey(1), traj, stats, rows
 
 
-def compile_seconds(schedule: str, batch: int, steps: int, cache: str = "") -> tuple[object, float]:
-    if cache:
-        use_compilation_cache(cache)
-    epoch, args = variant(schedule, batch, steps)
-    tic = time.perf_counter()
-    compiled = epoch.lower(*args).compile()
-    return compiled, time.perf_counter() - tic
+def variant_epoch(schedule: str, batch: int, steps: int):
+    """world_model.train's jitted epoch for this schedule and batch size."""
+    cfg = config(schedule, batch, steps)
+    spec = WorldModelSpec(dynamics_spec(cfg, OBS_DIM, ACTION_DIM))
+    return make_dynamics_epoch(cfg, spec, dynamics_optimizer(cfg))
 
 
 def compile_in_worker(schedule: str, batch: int, steps: int, cache: str) -> float:
-    return compile_seconds(schedule, batch, steps, cache)[1]
+    use_compilation_cache(cache)
+    return compile_timed(variant_epoch(schedule, batch, steps), *epoch_inputs(steps))[1]
 
 
 def main() -> None:
@@ -80,6 +79,7 @@ def main() -> None:
     print(f"device: {device.device_kind} ({device.platform}), {os.cpu_count()} CPU cores; jax {jax.__version__}; "
           f"{args.steps} steps per call, median of {args.repeats} calls", flush=True)
 
+    inputs = epoch_inputs(args.steps)
     compiled, compile_s = {}, {}
     if args.compile_workers > 1:
         cache = tempfile.mkdtemp(prefix="stage1_step_cache_")
@@ -87,33 +87,25 @@ def main() -> None:
             futures = {v: pool.submit(compile_in_worker, *v, args.steps, cache) for v in variants}
             compile_s = {v: f.result() for v, f in futures.items()}
         use_compilation_cache(cache)
-        for v in variants:
-            compiled[v], seconds = compile_seconds(*v, args.steps)
+    for v in variants:
+        compiled[v], seconds = compile_timed(variant_epoch(*v, args.steps), *inputs)
+        if args.compile_workers > 1:
             print(f"{v[0]}, batch {v[1]}: compiled in a worker in {compile_s[v]:.1f} s, loaded from its cache in "
                   f"{seconds:.1f} s", flush=True)
-    else:
-        for v in variants:
-            compiled[v], compile_s[v] = compile_seconds(*v, args.steps)
-            print(f"{v[0]}, batch {v[1]}: compiled in {compile_s[v]:.1f} s", flush=True)
+        else:
+            compile_s[v] = seconds
+            print(f"{v[0]}, batch {v[1]}: compiled in {seconds:.1f} s", flush=True)
 
-    call_args = {v: variant(*v, args.steps)[1] for v in variants}
-    times = {v: [] for v in variants}
-    for v in variants:
-        jax.block_until_ready(compiled[v](*call_args[v]))  # warm-up
-    for _ in range(args.repeats):
-        for v in variants:
-            tic = time.perf_counter()
-            out = compiled[v](*call_args[v])
-            jax.block_until_ready(out)
-            times[v].append(time.perf_counter() - tic)
-            if not np.isfinite(float(out[2])):
-                raise FloatingPointError(f"{v}: the loss is {float(out[2])}")
+    run_s, outs = time_runs(compiled, inputs, args.repeats)
+    for v, out in outs.items():
+        if not np.isfinite(float(out[2])):
+            raise FloatingPointError(f"{v}: the loss is {float(out[2])}")
 
     print()
     print("| schedule | batch | trace + compile (s) | ms per step | windows per s | s per 500 steps |")
     print("|---|--:|--:|--:|--:|--:|")
     for schedule, batch in variants:
-        step = float(np.median(times[(schedule, batch)])) / args.steps
+        step = run_s[(schedule, batch)] / args.steps
         print(f"| {schedule} | {batch} | {compile_s[(schedule, batch)]:.1f} | {1e3 * step:.1f} | {batch / step:,.0f} "
               f"| {500 * step:.1f} |")
 

@@ -220,6 +220,12 @@ def r2_per_step(spec, params, traj, stats, t, horizon) -> dict:
     return report
 
 
+def dynamics_spec(cfg: WorldModelConfig, obs_dim: int, action_dim: int) -> DynamicsSpec:
+    """The dynamics network's sizes and schedule from the config."""
+    return DynamicsSpec(obs_dim, action_dim, cfg.history, cfg.lstm_layers, cfg.lstm_hidden, cfg.gru_hidden,
+                        cfg.dropout, cfg.refinement, cfg.lstm_schedule)
+
+
 def dynamics_optimizer(cfg: WorldModelConfig) -> optax.GradientTransformation:
     """AdamW on a cosine schedule over the whole training (max_epochs x steps_per_epoch), gradients clipped."""
     schedule = optax.cosine_decay_schedule(cfg.lr, cfg.max_epochs * cfg.steps_per_epoch)
@@ -275,7 +281,7 @@ def train_dynamics(cfg: WorldModelConfig, spec: WorldModelSpec, traj, stats, tra
         elif e - best[2] >= cfg.patience:
             log(f"  early stop: no better validation loss since epoch {best[2]}")
             break
-        if cfg.time_limit_minutes and time.perf_counter() - tic > 60 * cfg.time_limit_minutes:
+        if cfg.time_limit_minutes and seconds > 60 * cfg.time_limit_minutes:
             log(f"  time limit of {cfg.time_limit_minutes} min reached after epoch {e}")
             break
     return best[1], history, r2_per_step(spec, best[1], traj, stats, val_t, cfg.horizon), best[2]
@@ -321,9 +327,8 @@ def fit(cfg: WorldModelConfig, arrays: dict, env: EnvSpec, log=print) -> tuple[W
     val_rows = np.flatnonzero(has_next & is_val).astype(np.int32)
     if len(val_rows) == 0:
         val_rows = train_rows
-    dynamics = DynamicsSpec(env.obs_dim, env.action_dim, cfg.history, cfg.lstm_layers, cfg.lstm_hidden, cfg.gru_hidden,
-                            cfg.dropout, cfg.refinement, cfg.lstm_schedule)
-    spec = WorldModelSpec(dynamics, cfg.vae_hidden, cfg.vae_latent, cfg.vae_kl_weight)
+    spec = WorldModelSpec(dynamics_spec(cfg, env.obs_dim, env.action_dim), cfg.vae_hidden, cfg.vae_latent,
+                          cfg.vae_kl_weight)
     stats = target_stats(traj, train_rows)
     key_dyn, key_vae = jax.random.split(jax.random.PRNGKey(cfg.seed))
     log(f"world model for {env.gym_id}: {len(train_rows)} training rows, {len(val_rows)} validation rows")
