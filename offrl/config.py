@@ -10,6 +10,7 @@ other key is an error. Every field can be overridden on the command line (`--num
 """
 
 import dataclasses
+import functools
 import os
 import sys
 import tempfile
@@ -17,7 +18,13 @@ from dataclasses import dataclass
 from typing import TypeVar
 
 import pyrallis
+import pyrallis.wrappers.docstring
 import yaml
+
+# pyrallis looks up each field's help text with inspect.getsource(its dataclass), which parses the whole module
+# again for every field: about 1 s per load_config of MoReBRAC's config. The source does not change while we run.
+pyrallis.wrappers.docstring.get_attribute_docstring = functools.lru_cache(maxsize=None)(
+    pyrallis.wrappers.docstring.get_attribute_docstring)
 
 # Sections that algorithms of this project read from the shared per-dataset files.
 ALGORITHM_SECTIONS = ("rebrac", "morebrac", "world_model", "td3_bc", "iql", "sac_rnd", "more")
