@@ -1,7 +1,17 @@
 import os
+import shutil
+import tempfile
 
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 os.environ.setdefault("WANDB_MODE", "disabled")
+
+# One persistent compilation cache for the whole run, shared by the xdist workers (they inherit the variable from
+# the controller, which made the folder): many tests compile the same programs from fresh closures (a run and its
+# resumed twin, the same tiny networks in several files), and JAX's in-memory cache misses those. JAX keys each
+# entry by the program's HLO, the JAX version and the flags, so a hit is the executable a fresh compile would give.
+_COMPILATION_CACHE = None
+if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
+    _COMPILATION_CACHE = os.environ["JAX_COMPILATION_CACHE_DIR"] = tempfile.mkdtemp(prefix="offrl-tests-jax-cache-")
 
 import h5py
 import numpy as np
@@ -48,3 +58,8 @@ def hopper_random_file(tmp_path_factory):
     path = tmp_path_factory.mktemp("data") / "hopper_random.hdf5"
     collect("hopper", "random", 3000, str(path), seed=0)
     return str(path)
+
+
+def pytest_unconfigure(config):
+    if _COMPILATION_CACHE and not hasattr(config, "workerinput"):  # the controller made it, the controller removes it
+        shutil.rmtree(_COMPILATION_CACHE, ignore_errors=True)
