@@ -61,5 +61,5 @@ def hopper_random_file(tmp_path_factory):
 
 
 def pytest_unconfigure(config):
-    if _COMPILATION_CACHE and not hasattr(config, "workerinput"):  # the controller made it, the controller removes it
+    if _COMPILATION_CACHE:  # set only in the process that made the folder: workers inherit the variable
         shutil.rmtree(_COMPILATION_CACHE, ignore_errors=True)
