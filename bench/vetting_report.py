@@ -98,7 +98,7 @@ def main() -> None:
         rows.append((file, len(val), r2, summary, {k: stats[k] / n for k in (
             "pass_manifold", "pass_sensitivity", "pass_mc", "truncated", "accepted")}, stats["candidates"]))
 
-    fmt = lambda xs: " ".join(f"{x:.3f}" for x in xs)
+    fmt = lambda xs: " ".join("n/a" if np.isnan(x) else f"{x:.3f}" for x in xs)  # n/a: no held-out windows
     print("\n| dataset | val rows | R^2 states per step | R^2 rewards per step | E_t | S_t | D_t |\n"
           "|---|---|---|---|---|---|---|")
     for file, n_val, r2, th, _, _ in rows:

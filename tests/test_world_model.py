@@ -82,6 +82,19 @@ def test_dynamics_shapes_and_horizon_masks():
     np.testing.assert_array_equal(valid[:, 2], [1, 1, 0])  # rows 8, 9, then the array's end
 
 
+def test_r2_is_nan_where_no_held_out_window_reaches():
+    spec = tiny_spec()
+    arrays = flat_arrays([4, 6])
+    traj = make_trajectories(arrays, np.zeros(2, np.float32), np.ones(2, np.float32))
+    _, params = init_dynamics(spec.dynamics, jax.random.PRNGKey(0))
+    stats = DeltaStats(jnp.zeros(2), jnp.ones(2), jnp.zeros(()), jnp.ones(()))
+    empty = wm_train.r2_per_step(spec, params, traj, stats, jnp.zeros((0,), jnp.int32), 2)
+    assert all(np.isnan(empty[k]).all() for k in empty)  # not the 1.0 that 1 - 0 / eps would give
+    # Row 3 ends episode 0, so step 2 from it has no valid window: NaN there, a number at step 1.
+    report = wm_train.r2_per_step(spec, params, traj, stats, jnp.array([3]), 2)
+    assert np.isfinite(report["mse_state"][0]) and np.isnan(report["mse_state"][1])
+
+
 def test_lstm_only_simulator_has_no_gru_and_carries_no_state():
     """MORE's simulator (refinement=False): no GRU parameters, the hidden input passes through unused."""
     spec = DynamicsSpec(2, 1, 3, 2, 16, 16, 0.0, refinement=False)

@@ -203,12 +203,17 @@ def dynamics_loss(spec, params, traj, stats, t, horizon, key):
 
 
 def r2_per_step(spec, params, traj, stats, t, horizon) -> dict:
-    """Validation R^2 of next states (averaged over dimensions) and of rewards, per horizon step."""
+    """Validation R^2 of next states (averaged over dimensions) and of rewards, per horizon step; NaN for a step
+    that no window reaches (no held-out rows, or episodes too short), where the formula would give 1."""
     report = {"r2_state": [], "r2_reward": [], "mse_state": []}
     outputs = jax.device_get(jax.jit(lambda *a: multistep(spec, *a, horizon))(params, traj, stats, t))
     next_states, rewards = np.asarray(traj.next_states), np.asarray(traj.rewards)
     for next_state, reward, valid, row in zip(*outputs):
         m = valid > 0
+        if not m.any():
+            for k in report:
+                report[k].append(float("nan"))
+            continue
         true_s, true_r = next_states[row][m], rewards[row][m]
         pred_s, pred_r = next_state[m], reward[m]
         ss_res = ((pred_s - true_s) ** 2).sum(0)
