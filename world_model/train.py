@@ -211,8 +211,8 @@ def r2_per_step(spec, params, traj, stats, t, horizon) -> dict:
     for next_state, reward, valid, row in zip(*outputs):
         m = valid > 0
         if not m.any():
-            for k in report:
-                report[k].append(float("nan"))
+            for values in report.values():
+                values.append(float("nan"))
             continue
         true_s, true_r = next_states[row][m], rewards[row][m]
         pred_s, pred_r = next_state[m], reward[m]
