@@ -258,6 +258,15 @@ def test_world_model_cache_reuses_and_retrains(tmp_path, hopper_random_file, mon
     os.utime(hopper_random_file, (stat.st_atime, stat.st_mtime))
 
 
+def test_auto_schedule_is_layers_on_cpu_and_wavefront_on_accelerators(monkeypatch):
+    cfg = WorldModelConfig(**TINY)
+    assert cfg.lstm_schedule == "auto" and jax.default_backend() == "cpu"
+    assert wm_train.dynamics_spec(cfg, 2, 1).lstm_schedule == "layers"
+    monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
+    assert wm_train.dynamics_spec(cfg, 2, 1).lstm_schedule == "wavefront"
+    assert wm_train.dynamics_spec(dataclasses.replace(cfg, lstm_schedule="layers"), 2, 1).lstm_schedule == "layers"
+
+
 def test_lstm_schedule_is_not_in_the_fingerprint_and_is_checked(hopper_random_file):
     """Configs that differ only in the order of the LSTM's operations train the same model: one cache entry."""
     files = [hopper_random_file]
@@ -266,10 +275,13 @@ def test_lstm_schedule_is_not_in_the_fingerprint_and_is_checked(hopper_random_fi
     assert wm_train.fingerprint(layers, files, "hopper") == wm_train.fingerprint(wavefront, files, "hopper")
     assert wm_train.fingerprint(layers, files, "hopper") != wm_train.fingerprint(
         dataclasses.replace(layers, lstm_layers=3), files, "hopper")
-    with pytest.raises(ValueError, match=r"world_model.lstm_schedule must be one of 'layers', 'wavefront', got 'diag'"):
+    with pytest.raises(ValueError, match=r"world_model.lstm_schedule must be one of 'auto', 'layers', 'wavefront', "
+                                         r"got 'diag'"):
         WorldModelConfig(lstm_schedule="diag")
     with pytest.raises(ValueError, match=r"DynamicsSpec.lstm_schedule must be one of 'layers', 'wavefront'"):
         DynamicsSpec(2, 1, lstm_schedule="Wavefront")
+    with pytest.raises(ValueError, match=r"DynamicsSpec.lstm_schedule must be one of 'layers', 'wavefront', got 'auto'"):
+        DynamicsSpec(2, 1, lstm_schedule="auto")  # a spec is concrete: configs resolve "auto" before building one
     from offrl.config import ConfigError, load_config
 
     config = load_config(wm_train.StageOneConfig, ("world_model",), ["--world_model.lstm_schedule", "wavefront"])

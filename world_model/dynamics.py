@@ -21,7 +21,7 @@ versions. Cell (layer l, position t) needs only (l - 1, t), its input, and (l, t
 cells can run in two orders, chosen by `DynamicsSpec.lstm_schedule` (`world_model.lstm_schedule`). Both compute the
 same function of the same parameters (up to float32 rounding): the schedule is not part of the trained model.
 
-    "layers" (the default)   position by position, all layers for each position in turn, each cell its own input
+    "layers" ("auto" on CPU) position by position, all layers for each position in turn, each cell its own input
                              and recurrent matmuls: the order of the per-cell encoder this replaced, n * L (100 at
                              the defaults) dependent cells. `prefix` runs n - 1 positions, `last` and `step` one.
     "wavefront"              on diagonals: every cell with the same l + t runs at once, so a window of n positions
@@ -36,10 +36,12 @@ same function of the same parameters (up to float32 rounding): the schedule is n
 
 The wavefront is meant for GPUs: there the per-cell encoder is latency-bound (100 tiny dependent matmul pairs, each
 a kernel launch), and stage-1 training runs it `horizon` times per step plus its backward pass, so its time should
-follow the number of sequential steps and kernels rather than the FLOPs, which are the same. That is the design's
-expectation, not yet a GPU measurement. On a 2-core CPU, which is not latency-bound, the wavefront compiles a
-training step faster (about 0.67x) but runs it slower (1.2-1.3x), and candidate vetting is slower both to compile
-and to run, hence the default; `bench/lstm_wavefront.py` compares the two on any device.
+follow the number of sequential steps and kernels rather than the FLOPs, which are the same. On an H200 it does: a
+stage-1 training step at batch 256 takes 9.0 ms against 21.6 ms (`bench/stage1_step.py`, 2026-12-15). On a 2-core
+CPU, which is not latency-bound, the wavefront compiles a training step faster (about 0.67x) but runs it slower
+(1.2-1.3x), and candidate vetting is slower both to compile and to run. Hence configs default to "auto"
+(`resolve_schedule`): "layers" on a CPU, "wavefront" elsewhere. Candidate vetting has not been compared on a GPU;
+`bench/lstm_wavefront.py` compares the two on any device.
 
 With `refinement=False` (MORE's simulator) there is no GRU: the same head reads [dropout(enc_t), coarse_t]
 directly, so the model is the LSTM encoder with an MLP head, and no state is carried between steps.
@@ -58,10 +60,23 @@ import jax.numpy as jnp
 LSTM_SCHEDULES = ("layers", "wavefront")
 
 
-def check_schedule(value, field: str) -> None:
-    """A ValueError naming `field` unless `value` is one of LSTM_SCHEDULES."""
-    if value not in LSTM_SCHEDULES:
-        raise ValueError(f"{field} must be one of {', '.join(map(repr, LSTM_SCHEDULES))}, got {value!r}")
+def check_schedule(value, field: str, allow_auto: bool = False) -> None:
+    """A ValueError naming `field` unless `value` is one of LSTM_SCHEDULES (or "auto" where `allow_auto`)."""
+    allowed = ("auto", *LSTM_SCHEDULES) if allow_auto else LSTM_SCHEDULES
+    if value not in allowed:
+        raise ValueError(f"{field} must be one of {', '.join(map(repr, allowed))}, got {value!r}")
+
+
+def resolve_schedule(value: str) -> str:
+    """A config's schedule made concrete: "auto" is "layers" on a CPU and "wavefront" on an accelerator.
+
+    Measured: on a 2-core CPU "layers" runs a stage-1 training step 1.2-1.3x faster; on an H200 "wavefront" runs
+    it 2.4x faster (9.0 against 21.6 ms at batch 256, bench/stage1_step.py; docs/benchmarks.md). Other
+    accelerators are unmeasured and get "wavefront" too. The choice never changes the model, only its speed."""
+    check_schedule(value, "lstm_schedule", allow_auto=True)
+    if value != "auto":
+        return value
+    return "layers" if jax.default_backend() == "cpu" else "wavefront"
 
 
 @dataclass(frozen=True)

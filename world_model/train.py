@@ -38,6 +38,7 @@ from world_model.dynamics import (
     check_schedule,
     decode,
     init_dynamics,
+    resolve_schedule,
     shift_window,
     stack_cell_params,
     zero_hidden,
@@ -59,10 +60,9 @@ class WorldModelConfig:
     # The order of the LSTM encoder's cells, not the model: "layers" (position by position, all layers for each
     # position in turn) or "wavefront" (diagonals of layer + position: 19 sequential steps instead of 100 at the
     # defaults). Both compute the same function of the same parameters, so the cache key leaves it out and a cached
-    # model runs with the current value. Two exist because the better one depends on the device: "wavefront" is
-    # meant for GPUs, where the per-cell chain is latency-bound (expected, not yet measured); on a 2-core CPU
-    # bench/lstm_wavefront.py found it slower to run (a training step 1.2-1.3x), so "layers" is the default.
-    lstm_schedule: str = "layers"
+    # model runs with the current value. "auto" picks per device (dynamics.resolve_schedule): "layers" on a CPU,
+    # where it trains 1.2-1.3x faster, "wavefront" on an accelerator, where it trained 2.4x faster on an H200.
+    lstm_schedule: str = "auto"
     refinement: bool = True  # the GRU refinement module; False gives MORE's LSTM-only simulator
     dropout: float = 0.1
     horizon: int = 5  # tau: autoregressive training steps
@@ -86,7 +86,7 @@ class WorldModelConfig:
     cache_dir: str = "~/.cache/morebrac/world_models"
 
     def __post_init__(self):
-        check_schedule(self.lstm_schedule, "world_model.lstm_schedule")
+        check_schedule(self.lstm_schedule, "world_model.lstm_schedule", allow_auto=True)
 
 
 @dataclass
@@ -228,7 +228,7 @@ def r2_per_step(spec, params, traj, stats, t, horizon) -> dict:
 def dynamics_spec(cfg: WorldModelConfig, obs_dim: int, action_dim: int) -> DynamicsSpec:
     """The dynamics network's sizes and schedule from the config."""
     return DynamicsSpec(obs_dim, action_dim, cfg.history, cfg.lstm_layers, cfg.lstm_hidden, cfg.gru_hidden,
-                        cfg.dropout, cfg.refinement, cfg.lstm_schedule)
+                        cfg.dropout, cfg.refinement, resolve_schedule(cfg.lstm_schedule))
 
 
 def dynamics_optimizer(cfg: WorldModelConfig) -> optax.GradientTransformation:
@@ -344,7 +344,7 @@ def fit(cfg: WorldModelConfig, arrays: dict, env: EnvSpec, log=print) -> tuple[W
     report = {"env": env.gym_id, "train_rows": len(train_rows), "val_rows": len(val_rows),
               "best_epoch": best_epoch, "epochs": history, **r2, **vae_report,
               "dynamics_seconds": dyn_seconds, "total_seconds": time.perf_counter() - tic,
-              "lstm_schedule": cfg.lstm_schedule,  # of training (the times depend on it, the model does not)
+              "lstm_schedule": spec.dynamics.lstm_schedule,  # of training (the times depend on it, the model does not)
               "device": jax.devices()[0].device_kind}
     log(f"  validation R^2 per horizon step: states {np.round(r2['r2_state'], 3).tolist()}, "
         f"rewards {np.round(r2['r2_reward'], 3).tolist()}")
@@ -397,7 +397,7 @@ def world_model_for(config: TrainConfig, wm_cfg: WorldModelConfig, log=print):
     folder = Path(wm_cfg.cache_dir).expanduser() / f"{env_name}-{fingerprint(wm_cfg, files, env_name)}"
     if (folder / "model.msgpack").exists():
         log(f"reusing the world model in {folder}")
-        wm, spec, report = load(folder, wm_cfg.lstm_schedule)
+        wm, spec, report = load(folder, resolve_schedule(wm_cfg.lstm_schedule))
         return wm, spec, report, folder
     arrays, spec_env, files = load_trajectories(pairs, env)
     wm, spec, report = fit(wm_cfg, arrays, spec_env, log)
