@@ -6,7 +6,8 @@
 # 1. hopper datasets from the collector (random; "medium" from the SAC policy; "mixed": the policy with noise 0.3)
 #    collected on the CPUs while the GPU runs the ReBRAC speed table (1, 5, 10 seeds; CORL's loop; unroll 1 and 4);
 #    then, alone: kernels per ReBRAC update and per-leaf vs flat Adam (bench/profile_rebrac.py), and the LSTM
-#    encoder's two schedules (bench/lstm_wavefront.py: pick world_model.lstm_schedule by its run-time ratio);
+#    encoder's two schedules (bench/lstm_wavefront.py; world_model.lstm_schedule's default, auto, takes the
+#    wavefront on a GPU: pass layers if this says the wavefront is slower there);
 # 2. stage 1 on the three datasets (report.json: time, R^2 per horizon step);
 # 3. MoReBRAC's wall-clock against ReBRAC and candidates vetted per second (bench/morebrac_speed.py);
 # 4. per-dataset validation R^2 and filter pass rates (bench/vetting_report.py);
@@ -14,8 +15,9 @@
 #    the trained MoReBRAC actor's rollouts.
 # Timings run alone on the GPU; the two training runs of step 5 run one after the other.
 # Status: steps 1-3 ran on an H100 on 2026-12-15 inside a differently arranged call (its figures are in
-# docs/benchmarks.md); this script as written has not run end to end on a GPU, and neither profile_rebrac.py
-# nor lstm_wavefront.py has run on one.
+# docs/benchmarks.md); this script as written has not run end to end on a GPU. profile_rebrac.py ran on an H100
+# in the third session; lstm_wavefront.py has not finished on a GPU (bench/stage1_step.py compared the schedules'
+# training step on an H200 in the eighth).
 set -euo pipefail
 : "${POLICY:?set POLICY to a SAC policy npz in the npz format of offrl.policies}"
 OUT=${OUT:-gpu_report}; D=${DATA:-$OUT/data}; EPOCHS=${EPOCHS:-1000}; WM_MINUTES=${WM_MINUTES:-5}
