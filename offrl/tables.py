@@ -1,6 +1,6 @@
 """The paper's tables and learning curves from run folders, and the plan of runs that fills them.
 
-    python -m offrl.tables plan --num_seeds 5 [--ablation] [--run]    # the training commands (or run them)
+    python -m offrl.tables plan --num_seeds 5 [--ablation] [--run [--jobs N]]  # the training commands (or run them)
     python -m offrl.tables main runs/ --out docs/results              # main.md, main.csv
     python -m offrl.tables ablation runs/ --out docs/results          # ablation.md, ablation.csv
     python -m offrl.tables curves runs/ --out docs/results            # curves_<dataset type>.png
@@ -25,6 +25,7 @@ import csv
 import os
 import subprocess
 import sys
+import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -178,19 +179,53 @@ def plan_main(args, extra: list[str]) -> int:
             print(" ".join(run.argv()))
     if not args.run:
         return 0
+    if args.jobs < 1:
+        raise TableError(f"--jobs must be at least 1, got {args.jobs}")
     missing = sorted({run.algorithm for run in todo if not (REPO / "algorithms" / f"{run.algorithm}.py").exists()})
     if conflicts or missing:
         raise TableError(f"not running: {len(conflicts)} conflicting folders"
                          + (f", no script for {missing} in algorithms/" if missing else ""))
     env = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [str(REPO), os.environ.get("PYTHONPATH")]))}
-    failed = []
-    for i, run in enumerate(todo):
-        print(f"[{i + 1}/{len(todo)}] {run.name}", flush=True)
-        if subprocess.run(run.argv(sys.executable, str(REPO / "algorithms")), check=False, env=env).returncode:
-            failed.append(run.name)
+    if args.jobs > 1:
+        failed = run_commands(todo, args.jobs, env)
+    else:
+        failed = []
+        for i, run in enumerate(todo):
+            print(f"[{i + 1}/{len(todo)}] {run.name}", flush=True)
+            if subprocess.run(run.argv(sys.executable, str(REPO / "algorithms")), check=False, env=env).returncode:
+                failed.append(run.name)
     if failed:
         print(f"{len(failed)} of {len(todo)} runs failed: {', '.join(failed)}", file=sys.stderr)
     return 1 if failed else 0
+
+
+def run_commands(todo: list[PlannedRun], jobs: int, env: dict) -> list[str]:
+    """Run `jobs` of the planned runs at a time, each logging to <output_dir>/<name>.log; the names that failed.
+
+    Several processes sharing one GPU must not each preallocate JAX's default 75% of its memory, so each gets
+    1 / jobs of 90% (XLA_PYTHON_CLIENT_MEM_FRACTION) unless the caller set how JAX allocates. They also compile
+    at the same time: on a GPU host a MoReBRAC run's hybrid-phase program compiles for minutes when eight do at
+    once (docs/benchmarks.md), so a few jobs, not one per run, is the setting to start from."""
+    if not {"XLA_PYTHON_CLIENT_MEM_FRACTION", "XLA_PYTHON_CLIENT_PREALLOCATE"} & set(env):
+        env = {**env, "XLA_PYTHON_CLIENT_MEM_FRACTION": f"{0.9 / jobs:.3f}"}
+    waiting, running, failed = list(todo), [], []
+    while waiting or running:
+        while waiting and len(running) < jobs:
+            run = waiting.pop(0)
+            log = Path(run.output_dir) / f"{run.name}.log"
+            log.parent.mkdir(parents=True, exist_ok=True)
+            with open(log, "w") as out:
+                proc = subprocess.Popen(run.argv(sys.executable, str(REPO / "algorithms")), stdout=out,
+                                        stderr=subprocess.STDOUT, env=env)
+            running.append((run, proc))
+            print(f"[{len(todo) - len(waiting)}/{len(todo)}] {run.name} started, log {log}", flush=True)
+        time.sleep(0.2)
+        for run, proc in [r for r in running if r[1].poll() is not None]:
+            running.remove((run, proc))
+            print(f"{run.name} {'failed' if proc.returncode else 'finished'} (exit {proc.returncode})", flush=True)
+            if proc.returncode:
+                failed.append(run.name)
+    return failed
 
 
 # tables
@@ -450,6 +485,8 @@ def main(argv: list[str] | None = None) -> int:
     plan.add_argument("--output_dir", default="runs")
     plan.add_argument("--ablation", action="store_true", help="add MoReBRAC with each ablation flag off")
     plan.add_argument("--run", action="store_true", help="run the commands one after another (finished: skipped)")
+    plan.add_argument("--jobs", type=int, default=1,
+                      help="with --run: this many runs at a time, each logging to <output_dir>/<name>.log")
     for name, help_ in (("main", "main table: main.md, main.csv"), ("ablation", "ablation.md, ablation.csv"),
                         ("curves", "curves_<type>.png")):
         p = sub.add_parser(name, help=help_)

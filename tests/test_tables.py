@@ -2,6 +2,7 @@
 
 import csv
 import dataclasses
+import sys
 
 import numpy as np
 import pytest
@@ -11,7 +12,7 @@ from algorithms.rebrac import ReBRACConfig
 from offrl.config import TrainConfig
 from offrl.results import ABLATION_FLAGS, TableError, find_runs, group_cells
 from offrl.run_dir import RunDir
-from offrl.tables import ablation_table, main, main_table, plan_runs, plot_curves
+from offrl.tables import PlannedRun, ablation_table, main, main_table, plan_runs, plot_curves
 
 
 def _other_config(section: str):
@@ -233,6 +234,29 @@ def test_plan_names_runs_and_skips_finished_ones(tmp_path, capsys):
     main(["plan", "--algorithms", "rebrac", "--datasets", "hopper_medium", "--num_seeds", "5", "--output_dir", out])
     assert capsys.readouterr().out.splitlines()[-1] == (
         f"python algorithms/rebrac.py --resume {out}/rebrac-hopper-medium-v2")
+
+
+def test_plan_runs_jobs_at_a_time_with_a_share_of_gpu_memory_each(tmp_path, monkeypatch, capsys):
+    """--jobs 2: never more than two runs at once, each its own log, and JAX told to take 45% of the GPU each."""
+    out, events = tmp_path / "runs", tmp_path / "events.txt"
+    fake = ("import os, sys, time; f = open(sys.argv[1], 'a'); f.write(f'start {time.time()}\\n'); f.flush(); "
+            "time.sleep(1.0); print(os.environ['XLA_PYTHON_CLIENT_MEM_FRACTION']); "
+            "f.write(f'end {time.time()}\\n'); sys.exit(sys.argv[2] == 'iql-hopper-medium-v2')")
+    monkeypatch.setattr(PlannedRun, "argv", lambda self, *a: [sys.executable, "-c", fake, str(events), self.name])
+    monkeypatch.delenv("XLA_PYTHON_CLIENT_MEM_FRACTION", raising=False)
+    monkeypatch.delenv("XLA_PYTHON_CLIENT_PREALLOCATE", raising=False)
+    plan = ["plan", "--algorithms", "rebrac", "td3_bc", "iql", "--datasets", "hopper_medium", "--num_seeds", "1",
+            "--output_dir", str(out), "--run"]
+    assert main([*plan, "--jobs", "0"]) == 2
+    assert main([*plan, "--jobs", "2"]) == 1  # the fake iql run exits 1
+    assert "1 of 3 runs failed: iql-hopper-medium-v2" in capsys.readouterr().err
+    running, most = 0, 0
+    for _, kind in sorted((float(t), k) for k, t in (line.split() for line in events.read_text().splitlines())):
+        running += 1 if kind == "start" else -1
+        most = max(most, running)
+    assert most == 2 and events.read_text().count("start") == 3
+    for name in ("rebrac", "td3_bc", "iql"):
+        assert (out / f"{name}-hopper-medium-v2.log").read_text().strip() == "0.450"
 
 
 def test_plan_compares_the_arguments_after_the_separator(tmp_path, capsys):
