@@ -82,12 +82,16 @@ def test_dynamics_shapes_and_horizon_masks():
     np.testing.assert_array_equal(valid[:, 2], [1, 1, 0])  # rows 8, 9, then the array's end
 
 
-def test_r2_is_nan_where_no_held_out_window_reaches():
+def tiny_model(episode_lengths):
+    """(spec, trajectories, freshly initialised dynamics parameters, identity delta stats) on hand-built episodes."""
     spec = tiny_spec()
-    arrays = flat_arrays([4, 6])
-    traj = make_trajectories(arrays, np.zeros(2, np.float32), np.ones(2, np.float32))
+    traj = make_trajectories(flat_arrays(episode_lengths), np.zeros(2, np.float32), np.ones(2, np.float32))
     _, params = init_dynamics(spec.dynamics, jax.random.PRNGKey(0))
-    stats = DeltaStats(jnp.zeros(2), jnp.ones(2), jnp.zeros(()), jnp.ones(()))
+    return spec, traj, params, DeltaStats(jnp.zeros(2), jnp.ones(2), jnp.zeros(()), jnp.ones(()))
+
+
+def test_r2_is_nan_where_no_held_out_window_reaches():
+    spec, traj, params, stats = tiny_model([4, 6])
     empty = wm_train.r2_per_step(spec, params, traj, stats, jnp.zeros((0,), jnp.int32), 2)
     assert all(np.isnan(empty[k]).all() for k in empty)  # not the 1.0 that 1 - 0 / eps would give
     # Row 3 ends episode 0, so step 2 from it has no valid window: NaN there, a number at step 1.
@@ -291,11 +295,7 @@ def test_lstm_schedule_is_not_in_the_fingerprint_and_is_checked(hopper_random_fi
 
 
 def test_dynamics_loss_is_finite_and_differentiable():
-    spec = tiny_spec()
-    arrays = flat_arrays([10, 10])
-    traj = make_trajectories(arrays, np.zeros(2, np.float32), np.ones(2, np.float32))
-    _, params = init_dynamics(spec.dynamics, jax.random.PRNGKey(0))
-    stats = DeltaStats(jnp.zeros(2), jnp.ones(2), jnp.zeros(()), jnp.ones(()))
+    spec, traj, params, stats = tiny_model([10, 10])
     loss, grads = jax.value_and_grad(dynamics_loss, argnums=1)(spec, params, traj, stats, jnp.arange(0, 20, 3), 3,
                                                                jax.random.PRNGKey(1))
     assert np.isfinite(float(loss)) and all(np.isfinite(g).all() for g in jax.tree.leaves(grads))
