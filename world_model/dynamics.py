@@ -72,8 +72,8 @@ def resolve_schedule(value: str) -> str:
 
     Measured: on a 2-core CPU "layers" runs a stage-1 training step 1.2-1.3x faster; on an H200 "wavefront" runs
     it 2.4x faster (9.0 against 21.6 ms at batch 256, bench/stage1_step.py; docs/benchmarks.md). Other
-    accelerators are unmeasured and get "wavefront" too. The choice never changes the model, only its speed."""
-    check_schedule(value, "lstm_schedule", allow_auto=True)
+    accelerators are unmeasured and get "wavefront" too. The choice never changes the model, only its speed. Any
+    other value is returned as is: the config has checked it, and DynamicsSpec checks it again."""
     if value != "auto":
         return value
     return "layers" if jax.default_backend() == "cpu" else "wavefront"
