@@ -21,10 +21,13 @@ MoReBRAC on the same dataset; its average row is the mean over datasets and the 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import csv
 import os
+import signal
 import subprocess
 import sys
+import threading
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -209,23 +212,50 @@ def run_commands(todo: list[PlannedRun], jobs: int, env: dict) -> list[str]:
     if not {"XLA_PYTHON_CLIENT_MEM_FRACTION", "XLA_PYTHON_CLIENT_PREALLOCATE"} & set(env):
         env = {**env, "XLA_PYTHON_CLIENT_MEM_FRACTION": f"{0.9 / jobs:.3f}"}
     waiting, running, failed = list(todo), [], []
-    while waiting or running:
-        while waiting and len(running) < jobs:
-            run = waiting.pop(0)
-            log = Path(run.output_dir) / f"{run.name}.log"
-            log.parent.mkdir(parents=True, exist_ok=True)
-            with open(log, "w") as out:
-                proc = subprocess.Popen(run.argv(sys.executable, str(REPO / "algorithms")), stdout=out,
-                                        stderr=subprocess.STDOUT, env=env)
-            running.append((run, proc))
-            print(f"[{len(todo) - len(waiting)}/{len(todo)}] {run.name} started, log {log}", flush=True)
-        time.sleep(0.2)
-        for run, proc in [r for r in running if r[1].poll() is not None]:
-            running.remove((run, proc))
-            print(f"{run.name} {'failed' if proc.returncode else 'finished'} (exit {proc.returncode})", flush=True)
-            if proc.returncode:
-                failed.append(run.name)
+    with stopping_children_on_exit(running):
+        while waiting or running:
+            while waiting and len(running) < jobs:
+                run = waiting.pop(0)
+                log = Path(run.output_dir) / f"{run.name}.log"
+                log.parent.mkdir(parents=True, exist_ok=True)
+                with open(log, "w") as out:
+                    proc = subprocess.Popen(run.argv(sys.executable, str(REPO / "algorithms")), stdout=out,
+                                            stderr=subprocess.STDOUT, env=env)
+                running.append((run, proc))
+                print(f"[{len(todo) - len(waiting)}/{len(todo)}] {run.name} started, log {log}", flush=True)
+            time.sleep(0.2)
+            for run, proc in [r for r in running if r[1].poll() is not None]:
+                running.remove((run, proc))
+                print(f"{run.name} {'failed' if proc.returncode else 'finished'} (exit {proc.returncode})",
+                      flush=True)
+                if proc.returncode:
+                    failed.append(run.name)
     return failed
+
+
+@contextlib.contextmanager
+def stopping_children_on_exit(running: list):
+    """If the parallel runner stops early (Ctrl-C, an error, or SIGTERM, which a job scheduler or `timeout` sends
+    to this process alone), terminate the runs it started: otherwise they go on as orphans, each holding its share
+    of the GPU. A stopped run keeps its folder and last checkpoint, and the next `plan --run` resumes it."""
+    main_thread = threading.current_thread() is threading.main_thread()
+    previous = signal.getsignal(signal.SIGTERM) if main_thread else None
+    if main_thread:
+        signal.signal(signal.SIGTERM, lambda signum, frame: sys.exit(128 + signum))
+    try:
+        yield
+    finally:
+        if main_thread:
+            signal.signal(signal.SIGTERM, previous)
+        for run, proc in running:
+            if proc.poll() is None:
+                proc.terminate()
+                print(f"{run.name} stopped", file=sys.stderr, flush=True)
+        for _, proc in running:
+            try:
+                proc.wait(timeout=30)
+            except subprocess.TimeoutExpired:
+                proc.kill()
 
 
 # tables

@@ -2,7 +2,10 @@
 
 import csv
 import dataclasses
+import os
+import signal
 import sys
+import time
 
 import numpy as np
 import pytest
@@ -12,6 +15,7 @@ from algorithms.rebrac import ReBRACConfig
 from offrl.config import TrainConfig
 from offrl.results import ABLATION_FLAGS, TableError, find_runs, group_cells
 from offrl.run_dir import RunDir
+from offrl import tables
 from offrl.tables import PlannedRun, ablation_table, main, main_table, plan_runs, plot_curves
 
 
@@ -257,6 +261,33 @@ def test_plan_runs_jobs_at_a_time_with_a_share_of_gpu_memory_each(tmp_path, monk
     assert most == 2 and events.read_text().count("start") == 3
     for name in ("rebrac", "td3_bc", "iql"):
         assert (out / f"{name}-hopper-medium-v2.log").read_text().strip() == "0.450"
+
+
+def test_plan_run_stopped_by_sigterm_stops_the_runs_it_started(tmp_path, monkeypatch):
+    """SIGTERM reaches only the parent (a scheduler, `timeout`): it must not leave its runs going on as orphans."""
+    pids = tmp_path / "pids.txt"
+    fake = "import os, sys, time; open(sys.argv[1], 'a').write(f'{os.getpid()}\\n'); time.sleep(60)"
+    monkeypatch.setattr(PlannedRun, "argv", lambda self, *a: [sys.executable, "-c", fake, str(pids)])
+    real_sleep, before, sent = time.sleep, signal.getsignal(signal.SIGTERM), []
+
+    def sleep_then_sigterm(seconds):  # time.sleep itself: Popen.wait(timeout) sleeps too, so signal only once
+        real_sleep(seconds)
+        if not sent and pids.exists() and len(pids.read_text().split()) == 2:  # both runs started
+            sent.append(True)
+            os.kill(os.getpid(), signal.SIGTERM)
+
+    monkeypatch.setattr(tables.time, "sleep", sleep_then_sigterm)
+    plan = ["plan", "--algorithms", "rebrac", "td3_bc", "iql", "--datasets", "hopper_medium", "--num_seeds", "1",
+            "--output_dir", str(tmp_path / "runs"), "--run", "--jobs", "2"]
+    with pytest.raises(SystemExit) as stopped:
+        main(plan)
+    assert stopped.value.code == 128 + signal.SIGTERM
+    assert signal.getsignal(signal.SIGTERM) is before  # the handler was only for the runner's lifetime
+    started = [int(pid) for pid in pids.read_text().split()]
+    assert len(started) == 2  # the third run never started
+    for pid in started:
+        with pytest.raises(ProcessLookupError):  # terminated and reaped, not orphaned
+            os.kill(pid, 0)
 
 
 def test_plan_compares_the_arguments_after_the_separator(tmp_path, capsys):
