@@ -12,10 +12,10 @@ import pytest
 
 from algorithms.morebrac import MoReBRACConfig, MoReBRACParams
 from algorithms.rebrac import ReBRACConfig
+from offrl import tables
 from offrl.config import TrainConfig
 from offrl.results import ABLATION_FLAGS, TableError, find_runs, group_cells
 from offrl.run_dir import RunDir
-from offrl import tables
 from offrl.tables import PlannedRun, ablation_table, main, main_table, plan_runs, plot_curves
 
 
