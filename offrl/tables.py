@@ -189,14 +189,16 @@ def plan_main(args, extra: list[str]) -> int:
         raise TableError(f"not running: {len(conflicts)} conflicting folders"
                          + (f", no script for {missing} in algorithms/" if missing else ""))
     env = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [str(REPO), os.environ.get("PYTHONPATH")]))}
-    if args.jobs > 1:
-        failed = run_commands(todo, args.jobs, env)
-    else:
-        failed = []
-        for i, run in enumerate(todo):
-            print(f"[{i + 1}/{len(todo)}] {run.name}", flush=True)
-            if subprocess.run(run.argv(sys.executable, str(REPO / "algorithms")), check=False, env=env).returncode:
-                failed.append(run.name)
+    with sigterm_as_exit():
+        if args.jobs > 1:
+            failed = run_commands(todo, args.jobs, env)
+        else:  # subprocess.run kills its child on any exception, SystemExit included
+            failed = []
+            for i, run in enumerate(todo):
+                print(f"[{i + 1}/{len(todo)}] {run.name}", flush=True)
+                if subprocess.run(run.argv(sys.executable, str(REPO / "algorithms")), check=False,
+                                  env=env).returncode:
+                    failed.append(run.name)
     if failed:
         print(f"{len(failed)} of {len(todo)} runs failed: {', '.join(failed)}", file=sys.stderr)
     return 1 if failed else 0
@@ -212,7 +214,7 @@ def run_commands(todo: list[PlannedRun], jobs: int, env: dict) -> list[str]:
     if not {"XLA_PYTHON_CLIENT_MEM_FRACTION", "XLA_PYTHON_CLIENT_PREALLOCATE"} & set(env):
         env = {**env, "XLA_PYTHON_CLIENT_MEM_FRACTION": f"{0.9 / jobs:.3f}"}
     waiting, running, failed = list(todo), [], []
-    with stopping_children_on_exit(running):
+    try:
         while waiting or running:
             while waiting and len(running) < jobs:
                 run = waiting.pop(0)
@@ -230,23 +232,7 @@ def run_commands(todo: list[PlannedRun], jobs: int, env: dict) -> list[str]:
                       flush=True)
                 if proc.returncode:
                     failed.append(run.name)
-    return failed
-
-
-@contextlib.contextmanager
-def stopping_children_on_exit(running: list):
-    """If the parallel runner stops early (Ctrl-C, an error, or SIGTERM, which a job scheduler or `timeout` sends
-    to this process alone), terminate the runs it started: otherwise they go on as orphans, each holding its share
-    of the GPU. A stopped run keeps its folder and last checkpoint, and the next `plan --run` resumes it."""
-    main_thread = threading.current_thread() is threading.main_thread()
-    previous = signal.getsignal(signal.SIGTERM) if main_thread else None
-    if main_thread:
-        signal.signal(signal.SIGTERM, lambda signum, frame: sys.exit(128 + signum))
-    try:
-        yield
-    finally:
-        if main_thread:
-            signal.signal(signal.SIGTERM, previous)
+    finally:  # stopped early (Ctrl-C, SIGTERM under sigterm_as_exit, an error): stop the runs still going
         for run, proc in running:
             if proc.poll() is None:
                 proc.terminate()
@@ -256,6 +242,23 @@ def stopping_children_on_exit(running: list):
                 proc.wait(timeout=30)
             except subprocess.TimeoutExpired:
                 proc.kill()
+    return failed
+
+
+@contextlib.contextmanager
+def sigterm_as_exit():
+    """SIGTERM raises SystemExit here, as Ctrl-C raises KeyboardInterrupt, so that the runs `plan --run` started
+    are stopped on the way out. A job scheduler or `kill` signals this process alone: without this its runs would
+    go on as orphans, each holding its share of the GPU. A stopped run keeps its folder and last checkpoint, and
+    the next `plan --run` resumes it. (Signal handlers can only be set from the main thread.)"""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = signal.signal(signal.SIGTERM, lambda signum, frame: sys.exit(128 + signum))
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
 
 
 # tables

@@ -5,6 +5,7 @@ import dataclasses
 import os
 import signal
 import sys
+import threading
 import time
 
 import numpy as np
@@ -12,7 +13,6 @@ import pytest
 
 from algorithms.morebrac import MoReBRACConfig, MoReBRACParams
 from algorithms.rebrac import ReBRACConfig
-from offrl import tables
 from offrl.config import TrainConfig
 from offrl.results import ABLATION_FLAGS, TableError, find_runs, group_cells
 from offrl.run_dir import RunDir
@@ -263,30 +263,30 @@ def test_plan_runs_jobs_at_a_time_with_a_share_of_gpu_memory_each(tmp_path, monk
         assert (out / f"{name}-hopper-medium-v2.log").read_text().strip() == "0.450"
 
 
-def test_plan_run_stopped_by_sigterm_stops_the_runs_it_started(tmp_path, monkeypatch):
-    """SIGTERM reaches only the parent (a scheduler, `timeout`): it must not leave its runs going on as orphans."""
+@pytest.mark.parametrize("jobs", [1, 2])
+def test_plan_run_stopped_by_sigterm_stops_the_runs_it_started(tmp_path, monkeypatch, jobs):
+    """SIGTERM sent to the parent alone (a scheduler, `kill`) must not leave its runs going on as orphans."""
     pids = tmp_path / "pids.txt"
     fake = "import os, sys, time; open(sys.argv[1], 'a').write(f'{os.getpid()}\\n'); time.sleep(60)"
     monkeypatch.setattr(PlannedRun, "argv", lambda self, *a: [sys.executable, "-c", fake, str(pids)])
-    real_sleep, before, sent = time.sleep, signal.getsignal(signal.SIGTERM), []
+    before = signal.getsignal(signal.SIGTERM)
 
-    def sleep_then_sigterm(seconds):  # time.sleep itself: Popen.wait(timeout) sleeps too, so signal only once
-        real_sleep(seconds)
-        if not sent and pids.exists() and len(pids.read_text().split()) == 2:  # both runs started
-            sent.append(True)
-            os.kill(os.getpid(), signal.SIGTERM)
+    def sigterm_once_all_started():  # from a thread: the main thread is inside the runner, waiting on its runs
+        while not (pids.exists() and len(pids.read_text().split()) == jobs):
+            time.sleep(0.05)
+        os.kill(os.getpid(), signal.SIGTERM)
 
-    monkeypatch.setattr(tables.time, "sleep", sleep_then_sigterm)
+    threading.Thread(target=sigterm_once_all_started, daemon=True).start()
     plan = ["plan", "--algorithms", "rebrac", "td3_bc", "iql", "--datasets", "hopper_medium", "--num_seeds", "1",
-            "--output_dir", str(tmp_path / "runs"), "--run", "--jobs", "2"]
+            "--output_dir", str(tmp_path / "runs"), "--run", "--jobs", str(jobs)]
     with pytest.raises(SystemExit) as stopped:
         main(plan)
     assert stopped.value.code == 128 + signal.SIGTERM
     assert signal.getsignal(signal.SIGTERM) is before  # the handler was only for the runner's lifetime
     started = [int(pid) for pid in pids.read_text().split()]
-    assert len(started) == 2  # the third run never started
+    assert len(started) == jobs  # the later runs never started
     for pid in started:
-        with pytest.raises(ProcessLookupError):  # terminated and reaped, not orphaned
+        with pytest.raises(ProcessLookupError):  # stopped and reaped, not orphaned
             os.kill(pid, 0)
 
 
