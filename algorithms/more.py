@@ -9,7 +9,7 @@ MORE's parts and defaults:
                     (`world_model.refinement` is set from `more.gru_refinement`, False), trained and cached like
                     MoReBRAC's on the config's `world_model` datasets
     exploration     restrictive: the sensitivity filter (S_t) and the VAE manifold filter (E_t, truncation at
-                    E_max) with the reward penalty R / (1 + K max(0, p - l_p)); no MC-dropout filter
+                    E_max) with MoReBRAC's reward penalty (`world_model.vetting.penalised_reward`); no MC-dropout filter
     replay          real and synthetic transitions mixed 1:1 in every batch from the first update: no prioritised
                     part and no offline-only warm-up (MoReBRAC's curriculum)
     actor-critic    TD3+BC (`algorithms/td3_bc.py`, its `td3_bc` section of the same config file: alpha 2.5,

@@ -58,7 +58,9 @@ class MoReBRACParams:
     salient_fraction: float = 0.1
     E_t: str = "q0.95"  # manifold threshold on p(s, a): a number or a quantile over real pairs
     E_max: str = "q0.99"  # truncation threshold
-    S_t: str = "q0.95"  # sensitivity threshold (variance of next-state predictions)
+    S_t: str = "q0.95"  # sensitivity threshold (variance of the predictions under perturbed inputs)
+    sensitivity_statistic: str = "delta"  # variance of the predicted change; "next_state": of s' (the paper's words)
+    sensitivity_scope: str = "window"  # perturb the whole window ("window") or the current (s, a) only ("last")
     D_t: str = "q0.95"  # MC-dropout threshold (std of next-state predictions)
     l_p: str = "q0.5"  # penalty onset
     K_pen: float = 1.0  # K: penalty strength
@@ -145,7 +147,7 @@ def vetting_switches(p: MoReBRACParams, every_check: bool = False) -> VettingSwi
     on = lambda flag: every_check or flag
     return VettingSwitches(on(p.use_vae), on(p.use_sensitivity), on(p.use_mc_dropout),
                            on(p.use_vae and p.use_reward_penalty), p.perturbations, p.perturbation_sigma,
-                           p.mc_passes, p.K_pen)
+                           p.mc_passes, p.K_pen, p.sensitivity_statistic, p.sensitivity_scope)
 
 
 def make_morebrac(config: MoReBRACConfig, obs_dim: int, action_dim: int, wm_spec, env, thresholds: Thresholds,
@@ -203,7 +205,8 @@ def make_morebrac(config: MoReBRACConfig, obs_dim: int, action_dim: int, wm_spec
             return state._replace(agent=agent), (jax.tree.map(jnp.mean, info), stats)
 
         state, (info, stats) = jax.lax.scan(chunk, state, length=config.updates_per_epoch // p.synth_every)
-        totals = jax.tree.map(jnp.sum, stats)
+        per_step = {k.removesuffix("_per_step"): v.sum(0) for k, v in stats.items() if k.endswith("_per_step")}
+        totals = {k: v.sum() for k, v in stats.items() if not k.endswith("_per_step")}
         candidates = jnp.maximum(totals["candidates"], 1)
         accepted = jnp.maximum(totals["accepted"], 1)
         metrics = {
@@ -219,6 +222,11 @@ def make_morebrac(config: MoReBRACConfig, obs_dim: int, action_dim: int, wm_spec
             "synth/synthetic_fill": state.synthetic.fill.astype(jnp.float32),
             "synth/salient_fill": state.salient.fill.astype(jnp.float32),
         }
+        live = jnp.maximum(per_step["candidates"], 1)
+        for h in range(p.rollout_length):  # rollout step h: thresholds were calibrated on real windows (step 0)
+            for stat, label in (("accepted", "acceptance"), ("pass_manifold", "manifold_pass"),
+                                ("pass_sensitivity", "sensitivity_pass"), ("pass_mc", "mc_dropout_pass")):
+                metrics[f"synth/step{h}_{label}_rate"] = per_step[stat][h] / live[h]
         return state, metrics
 
     warmup_epochs = p.warmup_updates // config.updates_per_epoch if p.hybrid_sampling else 0

@@ -157,8 +157,71 @@ def test_reward_penalty_flag_changes_rewards_only(world, median_thresholds):
     np.testing.assert_allclose(off.transitions.observations, full.transitions.observations)
     penalised = full.transitions.rewards != off.transitions.rewards
     assert penalised.any() and full.stats["penalty_sum"] < off.stats["penalty_sum"] == off.stats["accepted"]
-    # Penalised rewards are the raw ones divided by 1 + K (p - l_p) > 1.
-    assert (np.abs(full.transitions.rewards[penalised]) < np.abs(off.transitions.rewards[penalised])).all()
+    # A penalised reward is below the model's own, whatever its sign; no reward is raised.
+    assert (full.transitions.rewards[penalised] < off.transitions.rewards[penalised]).all()
+    assert (full.transitions.rewards <= off.transitions.rewards).all()
+
+
+def identity_model(wm):
+    """The world model with its outputs zeroed: delta = 0 for every input, so s' = s (an identity map)."""
+    inner = dict(wm.dynamics_params["params"])
+    for name in ("coarse", "head_out"):
+        inner[name] = jax.tree.map(jnp.zeros_like, inner[name])
+    stats = wm.stats._replace(delta_mean=jnp.zeros_like(wm.stats.delta_mean))
+    return wm._replace(dynamics_params={**wm.dynamics_params, "params": inner}, stats=stats)
+
+
+@pytest.mark.parametrize("scope", ["window", "last"])
+def test_sensitivity_measures_the_model_not_the_perturbation(world, scope):
+    """An identity model scores 0 on the default statistic (the predicted change) in either scope; the literal
+    statistic (the variance of s' = s_pert + delta) scores the perturbation's own variance, sigma^2."""
+    from world_model.dynamics import zero_hidden
+    from world_model.rollouts import sensitivity
+    from world_model.sequences import gather_windows
+
+    _, wm, spec, traj, _, _ = world
+    states, actions, pad = gather_windows(traj, jnp.arange(0, 2000, 10), spec.dynamics.history)
+    hidden = zero_hidden(spec.dynamics, (states.shape[0],))
+    net = spec.dynamics_net
+
+    def stat(model, statistic):
+        switches = VettingSwitches(sensitivity_statistic=statistic, sensitivity_scope=scope, perturbation_sigma=0.1)
+        carries = net.apply(model.dynamics_params, states, actions, pad, method=net.prefix)
+        return np.asarray(sensitivity(spec, model, states, actions, pad, hidden, carries, jax.random.PRNGKey(3),
+                                      switches))
+
+    ident = identity_model(wm)
+    assert np.abs(stat(ident, "delta")).max() < 1e-10
+    literal = stat(ident, "next_state")
+    assert 0.5 * 0.01 < np.median(literal) < 1.5 * 0.01  # sample variance of 10 draws of sigma = 0.1
+    trained = stat(wm, "delta")
+    assert np.isfinite(trained).all() and np.median(trained) > 0
+
+
+def test_sensitivity_scopes_differ_only_in_what_they_perturb(world):
+    """"window" perturbs every real position, "last" only the current one: on windows whose history is padding
+    both perturb the same inputs and agree in distribution; on real windows the history's perturbation counts."""
+    from world_model.dynamics import zero_hidden
+    from world_model.rollouts import sensitivity
+    from world_model.sequences import gather_windows
+
+    _, wm, spec, traj, _, _ = world
+    states, actions, pad = gather_windows(traj, jnp.arange(0, 2000, 10), spec.dynamics.history)
+    hidden = zero_hidden(spec.dynamics, (states.shape[0],))
+    net = spec.dynamics_net
+
+    def stat(scope, pad):
+        switches = VettingSwitches(sensitivity_scope=scope)
+        carries = net.apply(wm.dynamics_params, states, actions, pad, method=net.prefix)
+        return np.asarray(sensitivity(spec, wm, states, actions, pad, hidden, carries, jax.random.PRNGKey(4),
+                                      switches))
+
+    real = stat("window", pad), stat("last", pad)
+    assert not np.allclose(*real)  # the history's perturbation moves the prediction
+    only_last_real = pad.at[:, :-1].set(1.0)
+    # the two draw their noise differently, so compare distributions
+    w, last = stat("window", only_last_real), stat("last", only_last_real)
+    assert 0.5 < np.median(w) / np.median(last) < 2.0
 
 
 TINY_RUN = ["--num_epochs", "4", "--updates_per_epoch", "8", "--eval_every", "2", "--eval_episodes", "1",

@@ -16,7 +16,14 @@ from world_model.model import WorldModelSpec, predict
 from world_model.sequences import episode_bounds, gather_windows, next_states_of
 from world_model.train import WorldModelConfig, dynamics_loss, make_trajectories, multistep
 from world_model.vae import VAE, negative_elbo, vae_loss
-from world_model.vetting import calibrate, manifold_masks, parse_threshold, reward_penalty_factor, spread
+from world_model.vetting import (
+    calibrate,
+    manifold_masks,
+    parse_threshold,
+    penalised_reward,
+    reward_penalty_factor,
+    spread,
+)
 
 TINY = {"history": 3, "lstm_layers": 2, "lstm_hidden": 16, "gru_hidden": 16, "horizon": 3, "batch_size": 64, "max_epochs": 2,
             "steps_per_epoch": 20, "vae_hidden": 32, "vae_steps": 50, "val_windows": 256}
@@ -204,6 +211,21 @@ def test_manifold_masks_penalty_and_spread_by_hand():
     samples = jnp.array([[[0.0, 2.0]], [[2.0, 2.0]]])  # 2 samples of 1 candidate, 2 dims
     var, std = spread(samples)
     np.testing.assert_allclose(var, [0.5]) and np.testing.assert_allclose(std, [0.5])
+
+
+def test_penalised_reward_never_raises_a_reward_and_falls_with_p():
+    rewards = jnp.array([-3.0, -0.28, 0.0, 0.5, 2.0])[:, None]
+    p = jnp.linspace(0.0, 10.0, 41)[None]
+    out = np.asarray(penalised_reward(rewards, p, 1.0, 2.0))
+    raw = np.broadcast_to(np.asarray(rewards), out.shape)
+    assert (out <= raw).all()
+    assert (np.diff(out, axis=1) <= 0).all()  # non-increasing in p, for both signs
+    np.testing.assert_allclose(out[:, np.asarray(p[0]) <= 2.0], raw[:, np.asarray(p[0]) <= 2.0])  # on the manifold
+    # the paper's form R / (1 + K (p - l_p)) for R >= 0, R (1 + K (p - l_p)) below zero; p = 4: factor 3
+    at4 = int(np.flatnonzero(np.isclose(p[0], 4.0))[0])
+    np.testing.assert_allclose(out[:, at4], [-9.0, -0.84, 0.0, 0.5 / 3, 2.0 / 3], rtol=1e-6)
+    # strictly lower off the manifold for any non-zero reward
+    assert (out[[0, 1, 3, 4], -1] < raw[[0, 1, 3, 4], -1]).all()
 
 
 def test_thresholds_absolute_or_quantile():

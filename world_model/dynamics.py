@@ -10,7 +10,8 @@ a_t) to the next state, as a normalised delta, and the reward:
 
 Dropout sits on the encoder's output and inside the refinement head, so MC-dropout passes reuse one LSTM pass.
 The encoder is split into the first n - 1 window positions (`prefix`) and the last one (`last`), so perturbing
-only the current state and action (the sensitivity check) re-runs 10 LSTM cells instead of 100. The GRU state
+only the current state and action (the sensitivity check's "last" scope) re-runs 10 LSTM cells instead of 100;
+its default "window" scope perturbs every position and re-runs the whole encoder (`encode`). The GRU state
 starts at zero at the first step of every training window and of every synthetic rollout, and is carried across
 the horizon's autoregressive steps.
 

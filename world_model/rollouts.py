@@ -25,7 +25,16 @@ from offrl.envs import EnvSpec, terminated
 from world_model.dynamics import decode, shift_window, zero_hidden
 from world_model.model import WorldModel, WorldModelSpec, score
 from world_model.sequences import Trajectories, gather_windows
-from world_model.vetting import Thresholds, manifold_masks, perturb, reward_penalty_factor, spread
+from world_model.vetting import (
+    SENSITIVITY_SCOPES,
+    SENSITIVITY_STATISTICS,
+    Thresholds,
+    manifold_masks,
+    penalised_reward,
+    perturb,
+    reward_penalty_factor,
+    spread,
+)
 
 
 @dataclass(frozen=True)
@@ -40,6 +49,15 @@ class VettingSwitches:
     perturbation_sigma: float = 0.01  # in world-model-normalised units
     mc_passes: int = 3  # k_mc
     penalty_k: float = 1.0  # K_pen
+    sensitivity_statistic: str = "delta"  # variance of the predicted change, or "next_state" (the paper's words)
+    sensitivity_scope: str = "window"  # perturb every real window position, or "last" (the current (s, a) only)
+
+    def __post_init__(self):
+        if self.sensitivity_statistic not in SENSITIVITY_STATISTICS:
+            raise ValueError(f"sensitivity statistic must be one of {SENSITIVITY_STATISTICS}, "
+                             f"got {self.sensitivity_statistic!r}")
+        if self.sensitivity_scope not in SENSITIVITY_SCOPES:
+            raise ValueError(f"sensitivity scope must be one of {SENSITIVITY_SCOPES}, got {self.sensitivity_scope!r}")
 
 
 class SyntheticBatch(NamedTuple):
@@ -73,17 +91,40 @@ def candidate_statistics(spec: WorldModelSpec, wm: WorldModel, states, actions, 
     if switches.vae:
         out["p"] = score(spec, wm, states[..., -1, :], actions[..., -1, :])
     if switches.sensitivity:
-        k_s, k_a = jax.random.split(k_sens)
-        s_pert = perturb(k_s, states[..., -1, :], switches.perturbations, switches.perturbation_sigma)
-        a_pert = perturb(k_a, actions[..., -1, :], switches.perturbations, switches.perturbation_sigma)
-        enc_pert = jax.vmap(lambda s, a: last(carries, s, a))(s_pert, a_pert)
-        preds = jax.vmap(lambda e, s: decode(wm.stats, s, refine(e, hidden, None))[0])(enc_pert, s_pert)
-        out["sensitivity"] = spread(preds)[0]
+        out["sensitivity"] = sensitivity(spec, wm, states, actions, pad, hidden, carries, k_sens, switches)
     if switches.mc_dropout:
         keys = jax.random.split(k_mc, switches.mc_passes)
         preds = jax.vmap(lambda k: decode(wm.stats, states[..., -1, :], refine(enc, hidden, k))[0])(keys)
         out["mc_std"] = spread(preds)[1]
     return out
+
+
+def sensitivity(spec: WorldModelSpec, wm: WorldModel, states, actions, pad, hidden, carries, key,
+                switches: VettingSwitches) -> jax.Array:
+    """The sensitivity statistic of candidates: the variance over K perturbed inputs of the predicted change
+    (next state minus the perturbed current state) or of the predicted next state, averaged over dimensions.
+
+    Scope "window" perturbs the states and actions of every real position of the window (padding stays as it is)
+    and re-runs the whole encoder per perturbation; "last" perturbs only the current state and action and reuses
+    the carries of the first n - 1 positions (`carries`)."""
+    model, params = spec.dynamics_net, wm.dynamics_params
+    k, sigma = switches.perturbations, switches.perturbation_sigma
+    k_s, k_a = jax.random.split(key)
+    if switches.sensitivity_scope == "window":
+        real = (1.0 - pad)[..., None]
+        s_pert = states[None] + real * (perturb(k_s, states, k, sigma) - states[None])
+        a_pert = actions[None] + real * (perturb(k_a, actions, k, sigma) - actions[None])
+        enc = jax.vmap(lambda s, a: model.apply(params, s, a, pad, method=model.encode))(s_pert, a_pert)
+        current = s_pert[..., -1, :]
+    else:
+        current = perturb(k_s, states[..., -1, :], k, sigma)
+        a_last = perturb(k_a, actions[..., -1, :], k, sigma)
+        enc = jax.vmap(lambda s, a: model.apply(params, carries, s, a, pad[..., -1], method=model.last))(
+            current, a_last)
+    refine = lambda e: model.apply(params, hidden, e, True, method=model.refine)
+    next_states = jax.vmap(lambda e, s: decode(wm.stats, s, refine(e))[0])(enc, current)
+    samples = next_states - current if switches.sensitivity_statistic == "delta" else next_states
+    return spread(samples)[0]
 
 
 def synthesize(spec: WorldModelSpec, wm: WorldModel, env: EnvSpec, traj: Trajectories, policy: PolicyView,
@@ -113,11 +154,13 @@ def synthesize(spec: WorldModelSpec, wm: WorldModel, env: EnvSpec, traj: Traject
         ok = {"manifold": jnp.ones_like(alive), "sensitivity": jnp.ones_like(alive), "mc": jnp.ones_like(alive)}
         truncate = ~finite
         penalty = jnp.ones_like(reward)
+        penalised = reward
         if switches.vae:
             ok["manifold"], too_far = manifold_masks(c["p"], thresholds.E_t, thresholds.E_max)
             truncate = truncate | too_far
             if switches.reward_penalty:
                 penalty = reward_penalty_factor(c["p"], switches.penalty_k, thresholds.l_p)
+                penalised = penalised_reward(reward, c["p"], switches.penalty_k, thresholds.l_p)
         if switches.sensitivity:
             ok["sensitivity"] = c["sensitivity"] <= thresholds.S_t
         if switches.mc_dropout:
@@ -127,7 +170,7 @@ def synthesize(spec: WorldModelSpec, wm: WorldModel, env: EnvSpec, traj: Traject
         done = terminated(env, next_raw)
         next_action = act(next_state, k_act)
         to_policy = lambda s: (wm.denormalize(s) - policy.mean) / policy.std
-        transition = Transitions(to_policy(states[:, -1]), actions[:, -1], reward * penalty,
+        transition = Transitions(to_policy(states[:, -1]), actions[:, -1], penalised,
                                  to_policy(next_state), next_action, done.astype(jnp.float32))
         record = {"candidates": alive, "accepted": accepted, "truncated": alive & truncate,
                   **{f"pass_{k}": alive & v for k, v in ok.items()}}
@@ -139,6 +182,8 @@ def synthesize(spec: WorldModelSpec, wm: WorldModel, env: EnvSpec, traj: Traject
     _, (transitions, accepted, record, sums) = jax.lax.scan(step, carry0, jax.random.split(k_roll, horizon))
     flat = lambda x: x.reshape(-1, *x.shape[2:])
     stats = {k: v.sum() for k, v in record.items()} | {k: v.sum() for k, v in sums.items()}
+    # per rollout step [H]: thresholds are calibrated at step 0 (real windows), so say where the rejections fall
+    stats |= {f"{k}_per_step": v.sum(1) for k, v in record.items()}
     return SyntheticBatch(jax.tree.map(flat, transitions), flat(accepted), stats)
 
 

@@ -1,19 +1,26 @@
 """The checks a synthetic transition must pass, each a pure function over a batch of candidates.
 
     manifold     keep when p(s, a) <= E_t; the rollout is truncated once p(s, a) > E_max
-    sensitivity  K perturbations (sigma in normalised units) of the current state and action; discard when the
-                 variance of the predicted next state, averaged over dimensions, exceeds S_t
+    sensitivity  K perturbations (sigma in normalised units) of the input states and actions (the whole window by
+                 default, or only its last position); discard when the variance over the perturbations of the
+                 predicted change delta(s, a), averaged over dimensions, exceeds S_t
     MC dropout   k_mc stochastic passes; discard when their standard deviation, averaged over dimensions,
                  exceeds D_t
-    penalty      R_new = R / (1 + K_pen * max(0, p - l_p))
+    penalty      R_new = R / (1 + x) for R >= 0 and R * (1 + x) for R < 0, x = K_pen * max(0, p - l_p)
 
 The paper prints the penalty as R / (1 + K (l_p - p)), which would raise the reward of pairs further off the
-manifold (p > l_p makes the denominator smaller); the authors' code penalises as written here. Note that for a
-negative reward the division moves it towards zero.
+manifold (p > l_p makes the denominator smaller); the authors' code divides by 1 + K max(0, p - l_p). Division
+alone moves a negative reward towards zero, so an off-manifold transition would look better than an on-manifold
+one; `penalised_reward` multiplies negative rewards instead, so the result is never above the raw reward and falls
+as p grows, for both signs.
+
+The paper's sensitivity statistic is the variance of the predicted next states s' = s_pert + delta(s_pert). That
+statistic carries the perturbation itself (sigma^2 per dimension): an identity model scores sigma^2 and the
+thresholds calibrated on real data sit just above that floor, so the test would mostly measure the noise. The
+default statistic ("delta") is the variance of the predicted change alone, which is 0 for an identity model and
+otherwise the model's own sensitivity; "next_state" keeps the literal one (docs/morebrac.md).
 
 Thresholds are numbers or quantiles of the same statistic on real data ("q0.95"), resolved by `calibrate`.
-Perturbations touch only the current (last) window position: the history is real data or already-vetted
-predictions, and this keeps the check at 10 LSTM cells per perturbation (see `world_model.dynamics`).
 """
 
 from __future__ import annotations
@@ -31,8 +38,20 @@ def manifold_masks(p: jax.Array, e_t: float, e_max: float) -> tuple[jax.Array, j
 
 
 def reward_penalty_factor(p: jax.Array, k_pen: float, l_p: float) -> jax.Array:
-    """1 / (1 + K max(0, p - l_p)): 1 on the manifold, smaller the further off it."""
+    """1 / (1 + K max(0, p - l_p)): 1 on the manifold, smaller the further off it (the attenuation of a positive
+    reward; a negative one is multiplied by its inverse, see `penalised_reward`)."""
     return 1.0 / (1.0 + k_pen * jnp.maximum(0.0, p - l_p))
+
+
+def penalised_reward(rewards: jax.Array, p: jax.Array, k_pen: float, l_p: float) -> jax.Array:
+    """R / (1 + x) for R >= 0, R * (1 + x) for R < 0, x = K max(0, p - l_p): never above R, and non-increasing in p
+    for either sign; R itself while p <= l_p."""
+    growth = 1.0 + k_pen * jnp.maximum(0.0, p - l_p)
+    return jnp.where(rewards >= 0, rewards / growth, rewards * growth)
+
+
+SENSITIVITY_STATISTICS = ("delta", "next_state")
+SENSITIVITY_SCOPES = ("window", "last")
 
 
 def spread(samples: jax.Array) -> tuple[jax.Array, jax.Array]:
