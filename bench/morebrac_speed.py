@@ -6,11 +6,13 @@
 The world model comes from the config's `world_model` section (trained first if it is not cached). Both
 algorithms run `--epochs` timed jitted epochs after one warm-up epoch that compiles, with the same seeds,
 updates per epoch and batch size, evaluation excluded; MoReBRAC's epochs are hybrid ones (synthesis included).
-Synthesis alone is then timed for each `--rollouts` count: candidates are the live (s, a) pairs that were
-vetted, so rollouts cut short by termination or truncation count only their live steps.
+Synthesis alone is then timed for each `--rollouts` count and each sensitivity scope in `--scopes` (the whole
+window perturbed, the default, or only the current (s, a)): candidates are the live (s, a) pairs that were vetted,
+so rollouts cut short by termination or truncation count only their live steps.
 """
 
 import argparse
+import dataclasses
 import time
 
 import jax
@@ -30,6 +32,7 @@ def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--epochs", type=int, default=5)
     parser.add_argument("--rollouts", type=int, nargs="+", default=[10_000, 50_000])
+    parser.add_argument("--scopes", nargs="+", default=["window", "last"], choices=["window", "last"])
     args, rest = parser.parse_known_args()
     config = load_config(morebrac.MoReBRACConfig, ("rebrac", "morebrac", "world_model"), rest)
     wm, wm_spec, _report, _ = world_model_for(config, config.world_model)
@@ -56,26 +59,28 @@ def main() -> None:
         print(f"| {name} | {t:.3f} | {config.updates_per_epoch / t:,.0f} | {t / t_rebrac:.2f}x |")
 
     p = config.morebrac
-    switches = morebrac.vetting_switches(p)
     ac = rebrac.ActorCritic.create(config.rebrac, spec.action_dim)
     params = ac.init(jax.random.PRNGKey(0), spec.obs_dim, spec.action_dim).actor.params
     policy = PolicyView(ac.actor.apply, normalizer.mean, normalizer.std)
-    print("\n| rollouts x steps | seconds per round | vetted candidates | candidates/s | accepted |\n|---|---|---|---|---|")
-    for b in args.rollouts:
-        # the world model, data and actor as arguments, as in training (closed over, they would be constants)
-        rollout = jax.jit(lambda wm, traj, params, key, b=b: synthesize(
-            wm_spec, wm, spec, traj, policy, params, key, thresholds, switches, b, p.rollout_length,
-            p.exploration_noise).stats)
-        jax.block_until_ready(rollout(wm, traj, params, jax.random.PRNGKey(0)))
-        tic = time.perf_counter()
-        rounds = 5
-        for k in range(rounds):
-            stats = rollout(wm, traj, params, jax.random.PRNGKey(k + 1))
-        jax.block_until_ready(stats)
-        seconds = (time.perf_counter() - tic) / rounds
-        vetted = int(stats["candidates"])
-        print(f"| {b} x {p.rollout_length} | {seconds:.4f} | {vetted} | {vetted / seconds:,.0f} | "
-              f"{int(stats['accepted']) / max(vetted, 1):.1%} |")
+    print("\n| sensitivity scope | rollouts x steps | seconds per round | vetted candidates | candidates/s | accepted |"
+          "\n|---|---|---|---|---|---|")
+    for scope in args.scopes:
+        switches = dataclasses.replace(morebrac.vetting_switches(p), sensitivity_scope=scope)
+        for b in args.rollouts:
+            # the world model, data and actor as arguments, as in training (closed over, they would be constants)
+            rollout = jax.jit(lambda wm, traj, params, key, b=b, switches=switches: synthesize(
+                wm_spec, wm, spec, traj, policy, params, key, thresholds, switches, b, p.rollout_length,
+                p.exploration_noise).stats)
+            jax.block_until_ready(rollout(wm, traj, params, jax.random.PRNGKey(0)))
+            tic = time.perf_counter()
+            rounds = 5
+            for k in range(rounds):
+                stats = rollout(wm, traj, params, jax.random.PRNGKey(k + 1))
+            jax.block_until_ready(stats)
+            seconds = (time.perf_counter() - tic) / rounds
+            vetted = int(stats["candidates"])
+            print(f"| {scope} | {b} x {p.rollout_length} | {seconds:.4f} | {vetted} | {vetted / seconds:,.0f} | "
+                  f"{int(stats['accepted']) / max(vetted, 1):.1%} |")
 
 
 if __name__ == "__main__":
