@@ -1,0 +1,421 @@
+"""One dataset's comparison end to end on one GPU: collect, stage 1, ReBRAC / MoReBRAC / MORE, table and curves.
+
+    python experiments/dataset_comparison.py --env hopper --dataset random --policy sac_hopper.npz \
+        --out runs/hopper_random --budget_minutes 24
+    python experiments/dataset_comparison.py --status runs/hopper_random      # from a second shell, at any time
+    python experiments/dataset_comparison.py --env hopper --dataset random --policy sac_hopper.npz \
+        --out /tmp/toy --preset toy                                           # the same pipeline at toy sizes (CPU)
+
+What runs, each as its own process (logs in <out>/logs/), as soon as what it needs exists:
+
+    collect_<kind>    random (random policy), medium (the SAC policy) and mixed (the same policy with N(0, 0.3^2)
+                      action noise) files of the environment, side by side on the CPUs (`offrl.collect`)
+    stage1_morebrac   MoReBRAC's world model on all three files (the paper pretrains on several datasets), with
+                      the default settings (early stopping) and `--wm_time_limit_minutes` as a guard
+    stage1_more       MORE's LSTM-only simulator on the same files, after MoReBRAC's (one stage 1 at a time)
+    rebrac            ReBRAC on the target file, from the moment it is collected (it needs no world model)
+    morebrac, more    each after its world model
+
+Training runs share the one GPU (XLA_PYTHON_CLIENT_PREALLOCATE=false) while their evaluations use the CPUs. Each
+gets `--time_limit_minutes` = the minutes left of `--budget_minutes` when it starts, less `--margin_minutes` for
+its final evaluation and outputs: a run that hits the limit stops at the end of that epoch and reports the update
+count it reached (final_scores.json), so the table never passes it as a full-length run. Running the command again
+with the same --out skips finished jobs and resumes started runs from their checkpoints.
+
+Outputs in <out>: data/ (the collected files), world_models/ (the cache), runs/ (the run folders), logs/,
+progress.md (rewritten every few seconds: what runs, for how long, each log's last line) and results/: the table
+builder's main table and curves and report.md (machine, commit, commands, behaviour returns, stage-1 time and R^2
+per horizon step, per-seed final scores with the updates reached, the filters' pass rates over training).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import shlex
+import signal
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from datetime import datetime, timezone
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+CONFIG_OF = {"random": "random", "medium": "medium", "mixed": "medium_replay"}  # the nearest D4RL dataset's config
+KINDS = ("random", "medium", "mixed")
+PRESETS = {
+    # sizes of the collected files, stage-1 and training overrides
+    "full": {"steps": {"random": 1_000_000, "medium": 1_000_000, "mixed": 300_000}, "wm": [], "train": {}},
+    "toy": {"steps": {"random": 3000, "medium": 3000, "mixed": 3000},
+            "wm": ["--world_model.history", "3", "--world_model.lstm_layers", "2", "--world_model.lstm_hidden", "16",
+                   "--world_model.gru_hidden", "16", "--world_model.horizon", "2", "--world_model.batch_size", "64",
+                   "--world_model.max_epochs", "2", "--world_model.steps_per_epoch", "20",
+                   "--world_model.vae_hidden", "32", "--world_model.vae_steps", "50", "--world_model.val_windows",
+                   "256"],
+            "train": {"all": ["--num_epochs", "4", "--updates_per_epoch", "20", "--eval_episodes", "2"],
+                      "rebrac": ["--rebrac.hidden_dim", "32", "--rebrac.batch_size", "64"],
+                      "morebrac": ["--rebrac.hidden_dim", "32", "--rebrac.batch_size", "64",
+                                   "--morebrac.warmup_updates", "40", "--morebrac.synth_every", "20",
+                                   "--morebrac.rollouts", "32", "--morebrac.synthetic_capacity", "1024",
+                                   "--morebrac.salient_capacity", "256", "--morebrac.calibration_windows", "256"],
+                      "more": ["--td3_bc.hidden_dim", "32", "--td3_bc.batch_size", "64", "--more.synth_every", "20",
+                               "--more.rollouts", "32", "--more.synthetic_capacity", "1024",
+                               "--more.calibration_windows", "256"]}},
+}
+
+
+@dataclass
+class Job:
+    name: str
+    command: list[str]
+    needs: tuple[str, ...] = ()
+    gpu: bool = False
+    run_dir: Path | None = None  # training runs: skipped when finished, resumed when started
+    time_limited: bool = False
+    state: str = "waiting"  # waiting | running | done | failed | skipped
+    started: float = 0.0
+    ended: float = 0.0
+    process: subprocess.Popen | None = field(default=None, repr=False)
+
+
+def parse_args(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0],
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--status", metavar="OUT", help="print OUT/progress.md and exit")
+    parser.add_argument("--env", default="hopper", choices=["hopper", "halfcheetah", "walker2d"])
+    parser.add_argument("--dataset", default="random", choices=KINDS, help="the collected file the agents train on")
+    parser.add_argument("--policy", help="the SAC behaviour policy (npz) for the medium and mixed files")
+    parser.add_argument("--out", type=Path)
+    parser.add_argument("--preset", default="full", choices=sorted(PRESETS))
+    parser.add_argument("--algorithms", nargs="+", default=["rebrac", "morebrac", "more"],
+                        choices=["rebrac", "morebrac", "more"])
+    parser.add_argument("--num_seeds", type=int, default=3)
+    parser.add_argument("--eval_every", type=int, default=25, help="epochs between evaluations (default 25)")
+    parser.add_argument("--budget_minutes", type=float, default=0.0,
+                        help="wall-clock for the whole experiment; 0: no time limit on the training runs")
+    parser.add_argument("--margin_minutes", type=float, default=1.5,
+                        help="kept back from each run's time limit for its final evaluation and outputs")
+    parser.add_argument("--wm_time_limit_minutes", type=float, default=4.0, help="guard on each stage 1's dynamics")
+    parser.add_argument("--workers", type=int, default=0, help="collector processes per file (0: cores / 3)")
+    parser.add_argument("extra", nargs="*", help="after --: overrides for every training command")
+    args = parser.parse_args(argv)
+    if not args.status and (args.out is None or (args.policy is None and set(args.algorithms) != {"rebrac"})):
+        parser.error("--out and --policy are required (the medium and mixed files need the behaviour policy)")
+    return args
+
+
+def last_line(path: Path) -> str:
+    """The last line of a log, where tqdm's carriage-return updates count as lines."""
+    if not path.exists():
+        return ""
+    with open(path, "rb") as f:
+        f.seek(max(0, path.stat().st_size - 4096))
+        tail = f.read().decode(errors="replace")
+    parts = [p.strip() for p in tail.replace("\r", "\n").split("\n") if p.strip()]
+    return parts[-1][:160] if parts else ""
+
+
+class Experiment:
+    def __init__(self, args):
+        self.args = args
+        self.out = args.out.resolve()
+        self.t0 = time.monotonic()
+        self.deadline = self.t0 + 60 * args.budget_minutes if args.budget_minutes else None
+        for sub in ("data", "logs", "runs", "results"):
+            (self.out / sub).mkdir(parents=True, exist_ok=True)
+        self.jobs = self.plan()
+
+    def minutes_left(self) -> float:
+        return (self.deadline - time.monotonic()) / 60 if self.deadline else float("inf")
+
+    def data_file(self, kind: str) -> Path:
+        return self.out / "data" / f"{self.args.env}_{kind}.hdf5"
+
+    def wm_args(self) -> list[str]:
+        files = ",".join(str(self.data_file(k)) for k in KINDS)
+        return ["--world_model.datasets", "[]", "--world_model.dataset_paths", f"[{files}]",
+                "--world_model.cache_dir", str(self.out / "world_models"),
+                "--world_model.time_limit_minutes", str(self.args.wm_time_limit_minutes),
+                *PRESETS[self.args.preset]["wm"]]
+
+    def plan(self) -> dict[str, Job]:
+        a, py = self.args, sys.executable
+        preset = PRESETS[a.preset]
+        kinds = KINDS if set(a.algorithms) - {"rebrac"} else (a.dataset,)
+        workers = a.workers or max(1, (os.cpu_count() or 3) // 3)
+        jobs = []
+        for seed, kind in enumerate(KINDS):
+            if kind not in kinds:
+                continue
+            policy = "random" if kind == "random" else a.policy
+            noise = "0.3" if kind == "mixed" else "0.0"
+            jobs.append(Job(f"collect_{kind}", [py, "-m", "offrl.collect", "--env", a.env, "--policy", policy,
+                                                "--steps", str(preset["steps"][kind]), "--noise", noise,
+                                                "--workers", str(workers), "--seed", str(seed),
+                                                "--out", str(self.data_file(kind))]))
+        target = f"{a.env}_{a.dataset}"
+        common = ["--config", str(ROOT / "configs" / f"{a.env}_{CONFIG_OF[a.dataset]}.yaml"), "--dataset", "",
+                  "--dataset_path", str(self.data_file(a.dataset)), "--env", a.env]
+        collected = tuple(j.name for j in jobs)
+        if "morebrac" in a.algorithms or "more" in a.algorithms:
+            stage1 = [py, "-m", "world_model.train", *common, *self.wm_args()]
+            jobs.append(Job("stage1_morebrac", stage1, collected, gpu=True))
+        if "more" in a.algorithms:
+            jobs.append(Job("stage1_more", [*stage1, "--world_model.refinement", "false"],
+                            ("stage1_morebrac",) if "morebrac" in a.algorithms else collected, gpu=True))
+        needs = {"rebrac": (f"collect_{a.dataset}",), "morebrac": ("stage1_morebrac",), "more": ("stage1_more",)}
+        for algo in a.algorithms:
+            run_dir = self.out / "runs" / f"{algo}-{target}"
+            command = [py, str(ROOT / "algorithms" / f"{algo}.py"), *common, "--num_seeds", str(a.num_seeds),
+                       "--eval_every", str(a.eval_every), "--output_dir", str(self.out / "runs"),
+                       "--run_name", run_dir.name, "--wandb_mode", "disabled", *preset["train"].get("all", []),
+                       *preset["train"].get(algo, []), *a.extra]
+            if algo != "rebrac":
+                command += self.wm_args()
+            jobs.append(Job(algo, command, needs[algo], gpu=True, run_dir=run_dir,
+                            time_limited=bool(a.budget_minutes)))
+        return {j.name: j for j in jobs}
+
+    # running
+    def command_for(self, job: Job) -> list[str] | None:
+        """The command to start now, or None when the job is already done."""
+        if job.name.startswith("collect_") and self.data_file(job.name.removeprefix("collect_")).exists():
+            return None
+        command = list(job.command)
+        if job.run_dir is not None:
+            if (job.run_dir / "final_scores.json").exists():
+                return None
+            if (job.run_dir / "checkpoint.msgpack").exists():
+                command = [command[0], command[1], "--resume", str(job.run_dir)]
+            elif job.run_dir.exists():  # started, never checkpointed: start again
+                for f in job.run_dir.iterdir():
+                    f.unlink() if f.is_file() else None
+            if job.time_limited:
+                limit = self.minutes_left() - self.args.margin_minutes
+                if limit <= 0:
+                    return []
+                command += ["--time_limit_minutes", f"{limit:.2f}"]
+        return command
+
+    def start(self, job: Job) -> None:
+        command = self.command_for(job)
+        if command is None or command == []:
+            job.state = "skipped" if command is None else "failed"
+            job.started = job.ended = time.monotonic()
+            if command == []:
+                self.note(f"{job.name}: no time left in the budget to start it")
+            return
+        env = {**os.environ, "PYTHONUNBUFFERED": "1", "PYTHONPATH": f"{ROOT}{os.pathsep}"
+               f"{os.environ.get('PYTHONPATH', '')}".rstrip(os.pathsep)}
+        if job.gpu:
+            env.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
+        with open(self.out / "logs" / f"{job.name}.log", "ab") as log:  # the child keeps its own descriptor
+            log.write(f"$ {shlex.join(command)}\n".encode())
+            log.flush()
+            job.process = subprocess.Popen(command, stdout=log, stderr=subprocess.STDOUT, cwd=ROOT, env=env,
+                                           start_new_session=True)
+        job.state, job.started = "running", time.monotonic()
+        with open(self.out / "commands.sh", "a") as f:
+            f.write(shlex.join(command) + "\n")
+
+    def note(self, text: str) -> None:
+        with open(self.out / "logs" / "experiment.log", "a") as f:
+            f.write(f"{datetime.now(timezone.utc):%H:%M:%S} {text}\n")
+
+    def step(self) -> bool:
+        """Start what can start, collect what ended; False once every job has ended."""
+        for job in self.jobs.values():
+            if job.state == "running" and job.process.poll() is not None:
+                job.state = "done" if job.process.returncode == 0 else "failed"
+                job.ended = time.monotonic()
+                self.note(f"{job.name}: {job.state} (exit {job.process.returncode}) after "
+                          f"{job.ended - job.started:.0f} s")
+        for job in self.jobs.values():
+            if job.state != "waiting":
+                continue
+            states = [self.jobs[n].state for n in job.needs if n in self.jobs]
+            if any(s == "failed" for s in states):
+                job.state = "failed"
+                self.note(f"{job.name}: not started, a job it needs failed")
+            elif all(s in ("done", "skipped") for s in states):
+                self.start(job)
+        return any(j.state in ("waiting", "running") for j in self.jobs.values())
+
+    def write_progress(self, final: bool = False) -> None:
+        now = time.monotonic()
+        lines = [f"# {self.args.env} {self.args.dataset}: {'finished' if final else 'running'}",
+                 f"elapsed {(now - self.t0) / 60:.1f} min" + (f", budget {self.args.budget_minutes:g} min"
+                                                               if self.deadline else ""),
+                 f"updated {datetime.now(timezone.utc):%Y-%m-%d %H:%M:%S} UTC", "",
+                 "| job | state | minutes | last line of its log |", "|---|---|--:|---|"]
+        for job in self.jobs.values():
+            minutes = ((job.ended or now) - job.started) / 60 if job.started else 0.0
+            line = last_line(self.out / "logs" / f"{job.name}.log").replace("|", "/")
+            lines.append(f"| {job.name} | {job.state} | {minutes:.1f} | {line} |")
+        tmp = self.out / "progress.md.tmp"
+        tmp.write_text("\n".join(lines) + "\n")
+        tmp.replace(self.out / "progress.md")
+
+    def stop_all(self, *_):
+        for job in self.jobs.values():
+            if job.state == "running":
+                os.killpg(job.process.pid, signal.SIGTERM)
+        self.write_progress(final=True)
+        sys.exit(1)
+
+    def run(self) -> None:
+        signal.signal(signal.SIGTERM, self.stop_all)
+        try:
+            while self.step():
+                self.write_progress()
+                time.sleep(3)
+        except KeyboardInterrupt:
+            self.stop_all()
+        self.write_progress(final=True)
+        self.results()
+        self.write_progress(final=True)
+
+    # results
+    def results(self) -> None:
+        py, results = sys.executable, self.out / "results"
+        runs = [str(j.run_dir) for j in self.jobs.values() if j.run_dir is not None and
+                (j.run_dir / "final_scores.json").exists()]
+        if runs:
+            for what in ("main", "curves"):
+                with open(self.out / "logs" / "tables.log", "ab") as log:
+                    subprocess.run([py, "-m", "offrl.tables", what, *runs, "--out", str(results)], stdout=log,
+                                   stderr=subprocess.STDOUT, cwd=ROOT, check=False)
+        (results / "report.md").write_text(self.report())
+
+    def report(self) -> str:
+        a = self.args
+        elapsed = (time.monotonic() - self.t0) / 60
+        lines = [f"# {a.env} {a.dataset}: ReBRAC, MoReBRAC and MORE ({a.preset} preset)", "",
+                 f"- machine: {machine()}", f"- date: {datetime.now(timezone.utc):%Y-%m-%d %H:%M} UTC",
+                 f"- commit: {commit()}", f"- command: `{shlex.join(sys.argv)}`",
+                 f"- whole experiment: {elapsed:.1f} min; every command it ran is in commands.sh", "",
+                 "## Datasets", "", "| file | transitions | episodes | behaviour return | normalised |",
+                 "|---|--:|--:|--:|--:|"]
+        for kind in KINDS:
+            if self.data_file(kind).exists():
+                lines.append(dataset_row(self.data_file(kind), a.env))
+        lines += ["", "## Stage 1", "",
+                  "| simulator | epochs | best epoch | dynamics s | total s | R^2 states, steps 1..H | R^2 rewards |",
+                  "|---|--:|--:|--:|--:|---|---|"]
+        for folder in sorted((self.out / "world_models").glob("*/report.json")):
+            lines.append(stage1_row(folder))
+        lines += ["", "## Final scores", "",
+                  "| run | updates reached | of | stopped at time limit | per seed | mean +/- std |",
+                  "|---|--:|--:|---|---|---|"]
+        for job in self.jobs.values():
+            if job.run_dir is not None:
+                lines.append(score_row(job))
+        lines += ["", "## Filters over training (mean over seeds)", ""]
+        for job in self.jobs.values():
+            if job.run_dir is not None and job.name != "rebrac":
+                lines += filter_rows(job)
+        return "\n".join(lines) + "\n"
+
+
+def machine() -> str:
+    try:
+        gpu = subprocess.run(["nvidia-smi", "--query-gpu=name,memory.total,driver_version", "--format=csv,noheader"],
+                             capture_output=True, text=True, timeout=20, check=False).stdout.strip()
+    except (OSError, subprocess.TimeoutExpired):
+        gpu = ""
+    return f"{gpu or 'no GPU'}; {os.cpu_count()} CPU cores; {platform.node()}"
+
+
+def commit() -> str:
+    if os.environ.get("EXPERIMENT_COMMIT"):
+        return os.environ["EXPERIMENT_COMMIT"]
+    try:
+        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, cwd=ROOT,
+                              timeout=10, check=False).stdout.strip() or "unknown"
+    except (OSError, subprocess.TimeoutExpired):
+        return "unknown"
+
+
+def dataset_row(path: Path, env: str) -> str:
+    import h5py
+
+    from offrl.datasets import episode_returns
+    from offrl.envs import env_spec, normalized_score
+
+    with h5py.File(path, "r") as f:
+        arrays = {k: f[k][:] for k in ("rewards", "terminals", "timeouts")}
+    returns = episode_returns(arrays)
+    score = normalized_score(env_spec(env), returns)
+    return (f"| {path.name} | {len(arrays['rewards']):,} | {len(returns):,} | {returns.mean():.1f} +/- "
+            f"{returns.std():.1f} | {score.mean():.1f} |")
+
+
+def stage1_row(path: Path) -> str:
+    r = json.loads(path.read_text())
+    fmt = lambda xs: " / ".join(f"{x:.3f}" for x in xs)
+    kind = "LSTM + GRU" if json.loads((path.parent / "spec.json").read_text())["dynamics"]["refinement"] else \
+        "LSTM only"
+    return (f"| {kind} ({path.parent.name}) | {len(r.get('epochs', []))} | {r.get('best_epoch')} | "
+            f"{r.get('dynamics_seconds', 0):.0f} | {r.get('total_seconds', 0):.0f} | {fmt(r['r2_state'])} | "
+            f"{fmt(r['r2_reward'])} |")
+
+
+def score_row(job: Job) -> str:
+    path = job.run_dir / "final_scores.json"
+    if not path.exists():
+        return f"| {job.run_dir.name} | missing ({job.state}) | | | | |"
+    s = json.loads(path.read_text())
+    score = s["normalized_score"]
+    per_seed = ", ".join(f"{x:.1f}" for x in score["per_seed"])
+    of = s.get("configured_updates", "")
+    return (f"| {job.run_dir.name} | {s['updates']:,} | {of:,} | {s.get('stopped_at_time_limit', False)} | "
+            f"{per_seed} | {score['mean']:.1f} +/- {score['std']:.1f} |" if of != "" else
+            f"| {job.run_dir.name} | {s['updates']:,} | | {s.get('stopped_at_time_limit', False)} | {per_seed} | "
+            f"{score['mean']:.1f} +/- {score['std']:.1f} |")
+
+
+def filter_rows(job: Job) -> list[str]:
+    path = job.run_dir / "metrics.jsonl"
+    if not path.exists():
+        return []
+    epochs = [r for r in map(json.loads, path.read_text().splitlines()) if "synth/acceptance_rate" in r]
+    if not epochs:
+        return [f"{job.run_dir.name}: no synthesis epoch logged", ""]
+    keys = ["acceptance_rate", "manifold_pass_rate", "sensitivity_pass_rate", "mc_dropout_pass_rate",
+            "truncation_rate", "mean_penalty_factor"]
+    picks = sorted({0, len(epochs) // 4, len(epochs) // 2, 3 * len(epochs) // 4, len(epochs) - 1})
+    lines = [f"{job.run_dir.name}:", "", "| after updates | " + " | ".join(k.removesuffix("_rate") for k in keys) +
+             " | accepted per rollout step |", "|--:|" + "--:|" * len(keys) + "---|"]
+    for i in picks:
+        r = epochs[i]
+        mean = lambda k, r=r: float(np.mean(r[k])) if k in r else float("nan")
+        steps = sorted(int(k.split("_")[0].removeprefix("synth/step")) for k in r if k.endswith("_acceptance_rate")
+                       and k.startswith("synth/step"))
+        per_step = " / ".join(f"{mean(f'synth/step{h}_acceptance_rate'):.1%}" for h in steps)
+        cells = " | ".join(f"{mean('synth/' + k):.3f}" if k == "mean_penalty_factor" else
+                           f"{mean('synth/' + k):.1%}" for k in keys)
+        lines.append(f"| {r['updates']:,} | {cells} | {per_step} |")
+    return lines + [""]
+
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
+    if args.status:
+        path = Path(args.status) / "progress.md"
+        print(path.read_text() if path.exists() else f"no progress file at {path} yet")
+        return 0
+    experiment = Experiment(args)
+    experiment.note(f"started: {shlex.join(sys.argv)}")
+    experiment.run()
+    failed = [j.name for j in experiment.jobs.values() if j.state == "failed"]
+    print(f"results in {experiment.out / 'results'}" + (f"; failed: {', '.join(failed)}" if failed else ""))
+    return 1 if failed else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
