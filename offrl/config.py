@@ -46,6 +46,10 @@ class TrainConfig:
     eval_every: int = 5  # epochs between evaluations (and checkpoints)
     eval_episodes: int = 10  # episodes per seed
     eval_seed: int = 0  # episode j of every evaluation resets its environment with seed eval_seed + j
+    # Stop at the end of the first epoch that ends past this many minutes of training in this process (compiling
+    # included; a resumed run counts from its resume), then evaluate, checkpoint and write the final outputs with
+    # the updates reached; `--resume` continues to num_epochs. 0: no limit.
+    time_limit_minutes: float = 0.0
     normalize_states: bool = True
     output_dir: str = "runs"
     run_name: str = ""  # empty: <algorithm>-<dataset>-seed<seed>-<time>

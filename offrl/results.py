@@ -9,6 +9,10 @@ when the runs agree on every resolved config field except `POOL_IGNORES` (seeds 
 appears twice; the cell's mean and std (ddof 0, as final_scores.json) are then over all pooled seeds. Otherwise the cell is refused with an error that names the runs: first for different datasets
 (`dataset` or `dataset_path` differ as written), then for different update counts (`num_epochs` x
 `updates_per_epoch`, or the updates of the final evaluation), then for any other setting.
+
+A run that `time_limit_minutes` stopped early (final_scores.json's `stopped_at_time_limit`) counts with the updates
+it reached: its final evaluation is not at its configured count, so it never shares a cell with a full-length run,
+and the tables name it (`Cell.describe`, the tables' notes). Its time limit itself is bookkeeping (POOL_IGNORES).
 """
 
 from __future__ import annotations
@@ -42,7 +46,7 @@ ABLATION_FLAGS = {
 }
 # Config fields that may differ between runs pooled into one cell: seeds and where / how the run was recorded.
 POOL_IGNORES = {"seed", "num_seeds", "output_dir", "run_name", "wandb_mode", "wandb_project", "resume",
-                "scan_unroll", "num_devices", "world_model.cache_dir"}
+                "scan_unroll", "num_devices", "time_limit_minutes", "world_model.cache_dir"}
 _D4RL_FILE = re.compile(r"^(?P<env>[a-z0-9]+)_(?P<type>[a-z_]+)-(?P<version>v\d+)$")  # hopper_medium_replay-v2
 
 
@@ -134,6 +138,11 @@ class Run:
         return int(self.config["num_epochs"]) * int(self.config["updates_per_epoch"]), int(self.final["updates"])
 
     @property
+    def stopped_at_time_limit(self) -> bool:
+        """Whether the time limit stopped the run before its configured updates (absent in older files: no)."""
+        return bool(self.final.get("stopped_at_time_limit", False))
+
+    @property
     def seeds(self) -> list[int]:
         return list(self.final["seeds"])
 
@@ -201,6 +210,11 @@ class Cell:
         return self.runs[0].updates[1]
 
     @property
+    def stopped_at_time_limit(self) -> bool:
+        """Whether any of its runs stopped at the time limit, before its configured updates."""
+        return any(run.stopped_at_time_limit for run in self.runs)
+
+    @property
     def mean(self) -> float:
         return float(self.scores.mean())
 
@@ -243,7 +257,9 @@ class Cell:
 
     def describe(self) -> str:
         seeds = sorted(self.seeds)
-        return (f"{self.label}: {len(seeds)} seeds {seeds}, {self.updates} updates <- "
+        limited = (f" (stopped at the time limit; {self.runs[0].updates[0]} configured)"
+                   if self.stopped_at_time_limit else "")
+        return (f"{self.label}: {len(seeds)} seeds {seeds}, {self.updates} updates{limited} <- "
                 + ", ".join(str(run.path) for run in self.runs))
 
 

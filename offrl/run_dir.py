@@ -3,7 +3,9 @@
     runs/<name>/config.yaml         the resolved config; `--resume runs/<name>` reads it back
     runs/<name>/metrics.jsonl       one line per epoch (training means) and per evaluation, per-seed lists
     runs/<name>/checkpoint.msgpack  the training state of all seeds after the last evaluation
-    runs/<name>/final_scores.json   per-seed and mean +/- std normalised score and return of the last evaluation
+    runs/<name>/final_scores.json   per-seed and mean +/- std normalised score and return of the last evaluation,
+                                    the epoch and updates reached, the configured ones, and whether the time limit
+                                    stopped the run before them (`stopped_at_time_limit`)
     runs/<name>/actor_seed<k>.npz   the final actors, usable as `offrl.collect --policy`
 """
 
@@ -73,9 +75,14 @@ class RunDir:
         with open(self.path / "metrics.jsonl", "w") as f:
             f.writelines(json.dumps(r) + "\n" for r in kept)
 
-    def write_final_scores(self, scores: dict, epoch: int, updates: int) -> dict:
-        summary = {"epoch": epoch, "updates": updates, "seeds": list(range(self.config.seed,
-                                                                              self.config.seed + self.config.num_seeds))}
+    def write_final_scores(self, scores: dict, epoch: int, updates: int, stopped_at_time_limit: bool = False) -> dict:
+        """`epoch` and `updates` are those the run reached; the configured ones stand beside them, and
+        `stopped_at_time_limit` says whether `time_limit_minutes` stopped the run before them."""
+        config = self.config
+        summary = {"epoch": epoch, "updates": updates, "configured_epochs": config.num_epochs,
+                   "configured_updates": config.num_epochs * config.updates_per_epoch,
+                   "stopped_at_time_limit": bool(stopped_at_time_limit),
+                   "seeds": list(range(config.seed, config.seed + config.num_seeds))}
         for key, values in scores.items():
             values = np.asarray(values, np.float64)
             summary[key] = {"per_seed": values.tolist(), "mean": float(values.mean()), "std": float(values.std())}

@@ -5,6 +5,7 @@
     python -m offrl.tables ablation runs/ --out docs/results          # ablation.md, ablation.csv
     python -m offrl.tables curves runs/ --out docs/results            # curves_<dataset type>.png
 
+`plan` skips finished runs and continues started ones with `--resume`, runs the time limit stopped included.
 `make table` runs the last three. Scores are the final D4RL normalised scores (x 100) of final_scores.json;
 curves come from metrics.jsonl's evaluations. How runs become cells, which runs may be pooled over seeds and
 which are refused: `offrl/results.py`. Every builder prints the run folders behind each cell.
@@ -23,6 +24,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import csv
+import json
 import os
 import signal
 import subprocess
@@ -95,6 +97,12 @@ class PlannedRun:
             if off != self.flags_off:
                 wrong.append(f"flags off {off} (planned {self.flags_off})")
         return ", ".join(wrong)
+
+
+def stopped_at_time_limit(folder: Path) -> bool:
+    """Whether the run in `folder` has final scores from a time-limited stop: not done, `--resume` continues it."""
+    path = folder / "final_scores.json"
+    return path.exists() and bool(json.loads(path.read_text()).get("stopped_at_time_limit", False))
 
 
 def _overrides(args: Sequence[str]) -> list[tuple[str, str]]:
@@ -175,9 +183,11 @@ def plan_main(args, extra: list[str]) -> int:
         if conflict:
             conflicts.append(run)
             print(f"# conflict: {run.folder} exists with {conflict}; pick another --output_dir")
-        elif (run.folder / "final_scores.json").exists():
+        elif (run.folder / "final_scores.json").exists() and not stopped_at_time_limit(run.folder):
             print(f"# done: {run.folder}")
         else:
+            if stopped_at_time_limit(run.folder):
+                print(f"# stopped at the time limit: {run.folder}; continued by")
             todo.append(run)
             print(" ".join(run.argv()))
     if not args.run:
@@ -284,6 +294,13 @@ def mark(text: str, how: str) -> str:
     return {"best": f"**{text}**", "second": f"<u>{text}</u>"}.get(how, text)
 
 
+def _time_limited(cells: list[Cell]) -> str:
+    """A sentence naming the cells whose runs stopped at the time limit ('' when none did)."""
+    stopped = sorted(c.label for c in cells if c.stopped_at_time_limit)
+    return (f" Stopped at the time limit before their configured updates, so shown at the updates they reached: "
+            f"{'; '.join(stopped)}." if stopped else "")
+
+
 def _average(cells: list[Cell | None]) -> float | None:
     return None if not cells or any(c is None for c in cells) else float(np.mean([c.mean for c in cells]))
 
@@ -373,7 +390,7 @@ def main_table(cells: dict[tuple, Cell], algorithms: Sequence[str] | None = None
     csv_header = ["type", "dataset"] + [f"{ALGORITHMS.get(a, a)} {x}" for a in algs for x in ("mean", "std", "seeds")]
     note = (f"Final D4RL normalised score after {_spread(list(cells.values()))}: mean ± std over seeds. "
             f"Per row, **bold** is the best and <u>underlined</u> the second; {DASH}: no run (an average needs "
-            f"every dataset it averages).")
+            f"every dataset it averages).{_time_limited(list(cells.values()))}")
     return Table(header, md, csv_header, table, note, [c for c in cells.values() if c.algorithm in algs])
 
 
@@ -416,7 +433,8 @@ def ablation_table(cells: dict[tuple, Cell], decimals: int = 1) -> Table:
     csv_header = ["dataset"] + [f"{variant_name(v)} {x}" for v in variants for x in ("mean", "change %", "seeds")]
     note = (f"MoReBRAC ablations: final D4RL normalised score after {_spread(list(cells.values()))}, mean over "
             f"seeds, and in brackets the change against full MoReBRAC on the same dataset, 100 (variant - full) / "
-            f"|full|. The average row compares the means over datasets; {DASH}: no run.")
+            f"|full|. The average row compares the means over datasets; {DASH}: no run."
+            f"{_time_limited(list(cells.values()))}")
     return Table(header, md, csv_header, table, note, list(cells.values()))
 
 

@@ -2,7 +2,14 @@
 
 An algorithm gives pure per-seed functions (`init(key)`, `epoch(state, data)`); this module vmaps them over seeds
 (the dataset is an unbatched argument, shared by all seeds), jits one whole epoch, and around it does what happens
-between epochs on the host: NaN checks, logging, evaluation, checkpoints, resuming and the final outputs.
+between epochs on the host: NaN checks, logging, evaluation, checkpoints, resuming, the time limit and the final
+outputs.
+
+Time limit (`time_limit_minutes`): the run stops at the end of the first epoch that ends past the limit, counted by
+`clock` from the start of `train` in this process (so compiling the first epoch counts, and a resumed run's limit
+counts from its resume). It then evaluates (unless that epoch was just evaluated), checkpoints, and writes the
+final outputs at the updates it reached, with `stopped_at_time_limit` in final_scores.json; `--resume` continues
+it to `num_epochs`.
 """
 
 from __future__ import annotations
@@ -23,6 +30,8 @@ from offrl.networks import export_actor
 from offrl.plotting import plot_learning_curve
 from offrl.run_dir import RunDir
 from offrl.seeds import seed_keys, seed_placement, vmap_seeds
+
+clock = time.monotonic  # what the time limit reads; tests replace it
 
 
 class Algorithm(NamedTuple):
@@ -55,6 +64,8 @@ def check_schedule(config: TrainConfig) -> None:
     for name in ("num_seeds", "num_epochs", "updates_per_epoch", "eval_every", "eval_episodes"):
         if getattr(config, name) < 1:
             raise ValueError(f"{name} must be at least 1, got {getattr(config, name)}")
+    if not config.time_limit_minutes >= 0:
+        raise ValueError(f"time_limit_minutes must be 0 (no limit) or more, got {config.time_limit_minutes}")
 
 
 def train(config: TrainConfig, algorithm: Algorithm, dataset: Dataset, normalizer: StateNormalizer,
@@ -62,8 +73,10 @@ def train(config: TrainConfig, algorithm: Algorithm, dataset: Dataset, normalize
     """Train all seeds, evaluating and checkpointing every `eval_every` epochs; returns the final scores.
 
     `data` is whatever the algorithm's epoch reads (a pytree, shared by all seeds); `extra_outputs` are written
-    to the run folder's `extra.json` (world-model reports, calibrated thresholds)."""
+    to the run folder's `extra.json` (world-model reports, calibrated thresholds). With `time_limit_minutes` the
+    run may stop before `num_epochs` (module docstring); the summary then says so."""
     check_schedule(config)
+    started = clock()
     run = RunDir.create(config, algorithm.name)
     placement = seed_placement(config.num_seeds, config.num_devices)
     if placement.num_devices > 1:
@@ -83,7 +96,7 @@ def train(config: TrainConfig, algorithm: Algorithm, dataset: Dataset, normalize
         (run.path / "extra.json").write_text(json.dumps(extra_outputs, indent=2))
     evaluator = Evaluator(dataset.spec, algorithm.act, normalizer, config.num_seeds, config.eval_episodes,
                           config.eval_seed)
-    last_checkpoint, scores = start, None
+    last_checkpoint, scores, epoch, stopped = start, None, start, False
     bar = tqdm(range(start + 1, config.num_epochs + 1), initial=start, total=config.num_epochs,
                desc=f"{algorithm.name} {dataset_label(config)}")
     for epoch in bar:
@@ -101,15 +114,24 @@ def train(config: TrainConfig, algorithm: Algorithm, dataset: Dataset, normalize
         updates = epoch * config.updates_per_epoch
         run.log({"epoch": epoch, "updates": updates, "updates_per_second": config.updates_per_epoch / seconds,
                  **metrics})
-        if epoch % config.eval_every == 0 or epoch == config.num_epochs:
+        elapsed = clock() - started
+        stopped = (config.time_limit_minutes > 0 and elapsed > 60 * config.time_limit_minutes
+                   and epoch < config.num_epochs)
+        if epoch % config.eval_every == 0 or epoch == config.num_epochs or stopped:
             scores = evaluator(algorithm.policy_params(state))
             run.log({"epoch": epoch, "updates": updates, **{f"eval/{k}": v for k, v in scores.items()}})
             run.save_checkpoint(state, epoch)
             last_checkpoint = epoch
             bar.set_postfix(score=f"{scores['normalized_score'].mean():.1f}")
+        if stopped:
+            bar.close()
+            print(f"time limit of {config.time_limit_minutes:g} min reached after epoch {epoch} of "
+                  f"{config.num_epochs} ({elapsed / 60:.1f} min in this process): stopped at {updates} of "
+                  f"{config.num_epochs * config.updates_per_epoch} updates; continue with --resume {run.path}")
+            break
     if scores is None:  # resumed a finished run: evaluate its final state again
         scores = evaluator(algorithm.policy_params(state))
-    summary = run.write_final_scores(scores, config.num_epochs, config.num_epochs * config.updates_per_epoch)
+    summary = run.write_final_scores(scores, epoch, epoch * config.updates_per_epoch, stopped_at_time_limit=stopped)
     params = algorithm.policy_params(state)
     for k in range(config.num_seeds):
         export_actor(jax.tree.map(lambda x, k=k: x[k], params), normalizer.mean, normalizer.std,
@@ -120,6 +142,7 @@ def train(config: TrainConfig, algorithm: Algorithm, dataset: Dataset, normalize
     run.close()
     score = summary["normalized_score"]
     print(f"{algorithm.name} {dataset_label(config)}: normalised score {score['mean']:.1f} +/- {score['std']:.1f} "
-          f"over {config.num_seeds} seeds -> {run.path}")
+          f"over {config.num_seeds} seeds after {summary['updates']} updates"
+          f"{' (stopped at the time limit)' if stopped else ''} -> {run.path}")
     summary["run_dir"] = str(run.path)
     return summary

@@ -31,7 +31,8 @@ CONFIGS = {"rebrac": ReBRACConfig, "morebrac": MoReBRACConfig, "td3_bc": _other_
 
 
 def write_run(root, name, algorithm, scores, dataset="hopper-medium-v2", dataset_path="", seed=0, num_epochs=4,
-              updates_per_epoch=100, eval_every=2, final_updates=None, flags_off=(), **fields):
+              updates_per_epoch=100, eval_every=2, final_updates=None, flags_off=(), stopped_at_time_limit=False,
+              **fields):
     """A finished run folder: config.yaml, metrics.jsonl and final_scores.json written through RunDir the way
     `offrl.training.train` writes them; the evaluations ramp linearly up to the final per-seed `scores`."""
     config = CONFIGS[algorithm](dataset=dataset, dataset_path=dataset_path, seed=seed, num_seeds=len(scores),
@@ -48,8 +49,9 @@ def write_run(root, name, algorithm, scores, dataset="hopper-medium-v2", dataset
         if epoch % eval_every == 0 or epoch == num_epochs:
             now = scores * epoch / num_epochs
             run.log({"epoch": epoch, "updates": updates, "eval/return": 30 * now, "eval/normalized_score": now})
-    run.write_final_scores({"return": 30 * scores, "normalized_score": scores}, num_epochs,
-                           final_updates or num_epochs * updates_per_epoch)
+    final_updates = final_updates or num_epochs * updates_per_epoch
+    run.write_final_scores({"return": 30 * scores, "normalized_score": scores}, final_updates // updates_per_epoch,
+                           final_updates, stopped_at_time_limit)
     return run.path
 
 
@@ -238,6 +240,30 @@ def test_plan_names_runs_and_skips_finished_ones(tmp_path, capsys):
     main(["plan", "--algorithms", "rebrac", "--datasets", "hopper_medium", "--num_seeds", "5", "--output_dir", out])
     assert capsys.readouterr().out.splitlines()[-1] == (
         f"python algorithms/rebrac.py --resume {out}/rebrac-hopper-medium-v2")
+
+
+def test_time_limited_runs_pool_only_with_runs_stopped_at_the_same_count_and_plan_resumes_them(tmp_path, capsys):
+    """A run the time limit stopped counts at the updates it reached, even beside a full run of the same settings
+    and time limit; two stopped at the same count pool (the limit is bookkeeping); `plan` resumes them."""
+    out = tmp_path / "runs"
+    name = "rebrac-hopper-medium-v2"
+    write_run(out, name, "rebrac", [40, 50], num_epochs=10, final_updates=300, stopped_at_time_limit=True,
+              time_limit_minutes=60.0)
+    write_run(tmp_path / "full", "a", "rebrac", [60], seed=2, num_epochs=10, time_limit_minutes=60.0)
+    with pytest.raises(TableError, match="different update counts"):
+        group_cells(find_runs([out, tmp_path / "full"]))
+    write_run(tmp_path / "other", "b", "rebrac", [30], seed=2, num_epochs=10, final_updates=300,
+              stopped_at_time_limit=True, time_limit_minutes=30.0)
+    (cell,) = group_cells(find_runs([out, tmp_path / "other"])).values()
+    assert cell.seeds == [0, 1, 2] and cell.updates == 300 and cell.stopped_at_time_limit
+    table = main_table({(cell.algorithm, cell.variant, cell.row): cell})
+    assert table.note.startswith("Final D4RL normalised score after 300 updates")
+    assert "Stopped at the time limit before their configured updates" in table.note
+    assert main(["plan", "--algorithms", "rebrac", "--datasets", "hopper_medium", "--num_seeds", "2",
+                 "--num_epochs", "10", "--output_dir", str(out)]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert lines[-2] == f"# stopped at the time limit: {out}/{name}; continued by"
+    assert lines[-1] == f"python algorithms/rebrac.py --resume {out}/{name}"
 
 
 def test_plan_runs_jobs_at_a_time_with_a_share_of_gpu_memory_each(tmp_path, monkeypatch, capsys):

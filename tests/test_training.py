@@ -91,3 +91,80 @@ def test_nan_loss_stops_the_run_and_keeps_the_last_good_checkpoint(tmp_path, hop
 def test_bad_schedule_is_rejected(tmp_path, hopper_random_file):
     with pytest.raises(ValueError, match="num_seeds must be at least 1"):
         run(tmp_path, hopper_random_file, "bad", "--num_seeds", "0")
+
+
+class MinuteClock:
+    """A fake `offrl.training.clock` on which a minute passes between reads: `train` reads it once when it starts
+    and once at the end of every epoch, so epoch e of a process ends e minutes after that process's start."""
+
+    def __init__(self):
+        self.now = -60.0
+
+    def __call__(self) -> float:
+        self.now += 60.0
+        return self.now
+
+
+def test_time_limit_stops_the_run_and_resume_continues_it(tmp_path, hopper_random_file, monkeypatch, capsys):
+    """A 2.5-minute limit stops a 6-epoch run at the end of epoch 3 (inside a 4-epoch warm-up, off the
+    evaluation schedule): it evaluates, checkpoints and writes its outputs at 12 of 24 updates; the tables count it
+    at 12 and refuse to pool it with the full-length run; `--resume` (its limit counted from the resume: epochs 4 to
+    6 end 1 to 3 minutes after it, the last one allowed to finish) ends where the uninterrupted run ends."""
+    from offrl.results import TableError, find_runs, group_cells
+    from offrl.tables import main_table
+
+    make = rebrac.make_algorithm
+
+    def with_warmup(config, obs_dim, action_dim):  # a warm-up epoch, as SAC-RND's and MoReBRAC's, told apart
+        algo = make(config, obs_dim, action_dim)
+
+        def warmup_epoch(state, data):
+            state, info = algo.epoch(state, data)
+            return state, {**info, "warmup": jax.numpy.ones(())}
+
+        return algo._replace(warmup_epoch=warmup_epoch, warmup_epochs=4)
+
+    monkeypatch.setattr(rebrac, "make_algorithm", with_warmup)
+    full = run(tmp_path, hopper_random_file, "full", "--num_epochs", "6")
+    clock = MinuteClock()
+    monkeypatch.setattr(offrl.training, "clock", clock)
+    cut = run(tmp_path, hopper_random_file, "cut", "--num_epochs", "6", "--time_limit_minutes", "2.5")
+    folder = tmp_path / "cut"
+    assert "time limit of 2.5 min reached after epoch 3 of 6" in capsys.readouterr().out
+    scores = json.loads((folder / "final_scores.json").read_text())
+    assert {k: scores[k] for k in ("epoch", "updates", "configured_epochs", "configured_updates",
+                                   "stopped_at_time_limit")} == {
+        "epoch": 3, "updates": 12, "configured_epochs": 6, "configured_updates": 24, "stopped_at_time_limit": True}
+    assert cut["updates"] == 12 and cut["stopped_at_time_limit"]
+    full_scores = json.loads((tmp_path / "full" / "final_scores.json").read_text())
+    assert full_scores["updates"] == 24 and full_scores["stopped_at_time_limit"] is False
+    records = [json.loads(line) for line in (folder / "metrics.jsonl").read_text().splitlines()]
+    assert [r["epoch"] for r in records if "critic_loss" in r] == [1, 2, 3]
+    assert [r["epoch"] for r in records if "eval/normalized_score" in r] == [2, 3]  # epoch 3 evaluated once
+    from flax.serialization import msgpack_restore
+
+    assert msgpack_restore((folder / "checkpoint.msgpack").read_bytes())["epoch"] == 3
+    for name in ("actor_seed0.npz", "actor_seed1.npz", "learning_curve.png"):
+        assert (folder / name).exists(), name
+
+    # The tables: the reached count, named as a time-limited stop, and never in a cell with the full-length run.
+    with pytest.raises(TableError, match="different update counts.*24 updates configured, final evaluation at 12"):
+        group_cells(find_runs([tmp_path]))
+    (cell,) = group_cells(find_runs([folder])).values()
+    assert cell.updates == 12 and cell.stopped_at_time_limit
+    assert "12 updates (stopped at the time limit; 24 configured)" in cell.describe()
+    note = main_table({(cell.algorithm, cell.variant, cell.row): cell}).note
+    assert "after 12 updates" in note and "Stopped at the time limit" in note
+
+    resumed = rebrac.main(["--resume", str(folder)])
+    assert resumed["updates"] == 24 and not resumed["stopped_at_time_limit"]
+    assert resumed["normalized_score"]["per_seed"] == pytest.approx(full["normalized_score"]["per_seed"], rel=1e-6)
+    records = [json.loads(line) for line in (folder / "metrics.jsonl").read_text().splitlines()]
+    assert [r["epoch"] for r in records if "critic_loss" in r] == [1, 2, 3, 4, 5, 6]
+    assert [r["epoch"] for r in records if "warmup" in r] == [1, 2, 3, 4]
+    assert [r["epoch"] for r in records if "eval/normalized_score" in r] == [2, 3, 4, 6]
+    a, b = np.load(tmp_path / "full" / "actor_seed0.npz"), np.load(folder / "actor_seed0.npz")
+    for key in a:
+        np.testing.assert_allclose(a[key], b[key], rtol=1e-6, atol=1e-7)
+    (cell,) = group_cells(find_runs([folder])).values()
+    assert cell.updates == 24 and not cell.stopped_at_time_limit
