@@ -245,10 +245,12 @@ def run(config: TrainConfig, wm_cfg: WorldModelConfig, p: MoReBRACParams, make_a
         name: str) -> dict:
     """Stage 1 (cached), threshold calibration on the training dataset, then stage 2 with the shared loop;
     `make_ac(action_dim)` builds the actor-critic."""
-    wm, wm_spec, report, folder = world_model_for(config, wm_cfg)
+    # Read once: the transitions, the calibration windows, and the world model's data (and cache key) if it is one
+    # of the world model's files.
+    loaded = load_arrays(config.dataset, config.dataset_path, config.env)
+    wm, wm_spec, report, folder = world_model_for(config, wm_cfg, loaded=loaded)
     print(f"world model R^2 per horizon step: states {np.round(report['r2_state'], 3).tolist()}, "
           f"rewards {np.round(report['r2_reward'], 3).tolist()} ({folder})")
-    loaded = load_arrays(config.dataset, config.dataset_path, config.env)  # read once: transitions and windows
     dataset, normalizer, offline = load_training_data(config, loaded)
     traj = make_trajectories(trajectory_arrays(loaded[0]), np.asarray(wm.state_mean), np.asarray(wm.state_std))
     thresholds, summary = calibrate_thresholds(p, wm_spec, wm, traj, config.seed)

@@ -54,7 +54,7 @@ def main() -> None:
     config = load_config(morebrac.MoReBRACConfig, ("rebrac", "morebrac", "world_model"), rest)
     wm_cfg, p = config.world_model, config.morebrac
     pairs = sources(config, wm_cfg)
-    parts = [load_trajectories([pair], config.env) for pair in pairs]  # each file read once
+    parts = [load_trajectories([pair], config.env) for pair in pairs]  # per file (world_model_for reads them too)
     env, files = parts[0][1], [file for _, _, (file,) in parts]
     if args.actor:  # checked before the world model, which may have to be trained first
         actor = load_policy(args.actor, env.obs_dim, env.action_dim)

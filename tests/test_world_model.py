@@ -2,6 +2,7 @@
 
 import dataclasses
 import json
+import os
 
 import jax
 import jax.numpy as jnp
@@ -249,17 +250,74 @@ def test_world_model_cache_reuses_and_retrains(tmp_path, hopper_random_file, mon
     changed = WorldModelConfig(**{**TINY, "dropout": 0.2}, dataset_paths=[hopper_random_file], cache_dir=str(tmp_path))
     assert wm_train.world_model_for(config, changed, log=lambda *_: None)[3] != folder
     # The same settings elsewhere (another cache folder) hash alike: the folder is not part of the key.
-    files = [hopper_random_file]
-    before = wm_train.fingerprint(cfg, files, "hopper")
-    assert before == wm_train.fingerprint(WorldModelConfig(**TINY, dataset_paths=files, cache_dir="/elsewhere"),
-                                          files, "hopper")
-    # A rewritten data file (new modification time) is a different training set.
-    import os
+    digest = wm_train.data_digest(wm_train.load_trajectories([("", hopper_random_file)], "hopper")[0])
+    before = wm_train.fingerprint(cfg, digest, "hopper")
+    assert folder.name == f"hopper-{before}" and report["data_sha256"] == digest
+    assert before == wm_train.fingerprint(WorldModelConfig(**TINY, dataset_paths=["/else/where.hdf5"],
+                                                           cache_dir="/elsewhere"), digest, "hopper")
 
-    stat = os.stat(hopper_random_file)
-    os.utime(hopper_random_file, (stat.st_atime, stat.st_mtime + 10))
-    assert wm_train.fingerprint(cfg, files, "hopper") != before
-    os.utime(hopper_random_file, (stat.st_atime, stat.st_mtime))
+
+def test_cache_key_is_the_content_of_the_data(tmp_path, hopper_random_file, monkeypatch):
+    """The same data at another path, with another modification time, found by name or by path, hit the cached
+    model without training it again; one changed value is another training set. A run's own dataset, already read
+    (`loaded`), is not read again for the key."""
+    import shutil
+
+    import h5py
+
+    from offrl.datasets import load_arrays
+
+    cfg = WorldModelConfig(**TINY, dataset_paths=[hopper_random_file], cache_dir=str(tmp_path / "cache"))
+    config = TrainConfig(dataset_path=hopper_random_file, env="hopper")
+    # A cache entry where this data's key puts it (test_world_model_cache_reuses_and_retrains trains real ones).
+    digest = wm_train.data_digest(wm_train.load_trajectories([("", hopper_random_file)], "hopper")[0])
+    folder = tmp_path / "cache" / f"hopper-{wm_train.fingerprint(cfg, digest, 'hopper')}"
+    folder.mkdir(parents=True)
+    (folder / "model.msgpack").write_bytes(b"")
+
+    def no_training(*args, **kwargs):
+        raise AssertionError("retrained on the same data")
+
+    monkeypatch.setattr(wm_train, "fit", no_training)
+    monkeypatch.setattr(wm_train, "load", lambda folder, schedule: (None, None, {}))
+    assert wm_train.world_model_for(config, cfg, log=lambda *_: None)[3] == folder
+    copy = tmp_path / "elsewhere" / "copied.hdf5"
+    copy.parent.mkdir()
+    shutil.copy(hopper_random_file, copy)
+    stat = os.stat(copy)
+    os.utime(copy, (stat.st_atime + 1000, stat.st_mtime + 1000))  # touched: a later modification time
+    moved = dataclasses.replace(cfg, dataset_paths=[str(copy)])
+    assert wm_train.world_model_for(TrainConfig(dataset_path=str(copy), env="hopper"), moved,
+                                    log=lambda *_: None)[3] == folder
+    # A D4RL name that resolves to the same file (another machine's D4RL_DATASET_DIR) is the same data too.
+    monkeypatch.setenv("D4RL_DATASET_DIR", str(copy.parent))
+    shutil.move(copy, copy.parent / "hopper_random-v2.hdf5")
+    by_name = dataclasses.replace(cfg, dataset_paths=[], datasets=["hopper-random-v2"])
+    assert wm_train.world_model_for(TrainConfig(dataset="hopper-random-v2"), by_name, log=lambda *_: None)[3] == folder
+    # The run's own file, read already, is reused for the key: nothing is read again.
+    loaded = load_arrays("", hopper_random_file, "hopper")
+
+    def no_reading(*args, **kwargs):
+        raise AssertionError("read the run's dataset again")
+
+    monkeypatch.setattr(wm_train, "load_arrays", no_reading)
+    assert wm_train.world_model_for(config, cfg, log=lambda *_: None, loaded=loaded)[3] == folder
+    monkeypatch.setattr(wm_train, "load_arrays", load_arrays)
+    # One changed reward is another training set: another key, so training starts.
+    changed = tmp_path / "changed.hdf5"
+    shutil.copy(hopper_random_file, changed)
+    with h5py.File(changed, "r+") as f:
+        original = f["rewards"][7]
+        f["rewards"][7] = original + 1.0
+    with pytest.raises(AssertionError, match="retrained on the same data"):
+        wm_train.world_model_for(TrainConfig(dataset_path=str(changed), env="hopper"),
+                                 dataclasses.replace(cfg, dataset_paths=[str(changed)]), log=lambda *_: None)
+    arrays = wm_train.load_trajectories([("", str(changed))], "hopper")[0]
+    assert wm_train.data_digest(arrays) != digest
+    arrays["rewards"][7] = original
+    assert wm_train.data_digest(arrays) == digest
+    # The dtype counts too, not only the bytes' values.
+    assert wm_train.data_digest({**arrays, "terminals": arrays["terminals"].astype(np.uint8)}) != digest
 
 
 def test_auto_schedule_is_layers_on_cpu_and_wavefront_on_accelerators(monkeypatch):
@@ -276,9 +334,9 @@ def test_lstm_schedule_is_not_in_the_fingerprint_and_is_checked(hopper_random_fi
     files = [hopper_random_file]
     layers, wavefront = (WorldModelConfig(**TINY, dataset_paths=files, lstm_schedule=s) for s in ("layers",
                                                                                                    "wavefront"))
-    assert wm_train.fingerprint(layers, files, "hopper") == wm_train.fingerprint(wavefront, files, "hopper")
-    assert wm_train.fingerprint(layers, files, "hopper") != wm_train.fingerprint(
-        dataclasses.replace(layers, lstm_layers=3), files, "hopper")
+    assert wm_train.fingerprint(layers, "data", "hopper") == wm_train.fingerprint(wavefront, "data", "hopper")
+    assert wm_train.fingerprint(layers, "data", "hopper") != wm_train.fingerprint(
+        dataclasses.replace(layers, lstm_layers=3), "data", "hopper")
     with pytest.raises(ValueError, match=r"world_model.lstm_schedule must be one of 'auto', 'layers', 'wavefront', "
                                          r"got 'diag'"):
         WorldModelConfig(lstm_schedule="diag")

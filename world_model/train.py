@@ -4,8 +4,11 @@
 
 The simulator learns from every dataset the config's `world_model` section lists (hopper random, medium and
 expert by default), so one model serves all runs on that environment: it is cached under `cache_dir` by a hash of
-its settings (all but `cache_dir` and `lstm_schedule`, which do not change the model) and of the files it read
-(path, size, modification time), and retrained only when those change.
+its settings (all but `cache_dir` and `lstm_schedule`, which do not change the model, and the dataset names and
+paths, which only say where the data are) and of the content of the data it trains on (a sha256 over the merged
+arrays' names, dtypes, shapes and bytes, `data_digest`), and retrained only when those change: the same data read
+from another path or on another machine hit the cache, a rewritten file with the same arrays too, one changed value
+does not. The data are read once, before the lookup, and a miss trains on the arrays that were hashed.
 
 Training: sliding windows of `history` steps; `horizon`-step autoregressive rollouts along the real actions (the
 model's own predictions fed back into the window, the GRU state carried, the loss summed over the steps, steps
@@ -112,11 +115,15 @@ def trajectory_arrays(arrays: dict) -> dict:
     return {**part, "next_observations": next_obs, "has_next": has_next}
 
 
-def load_trajectories(pairs, env: str) -> tuple[dict, EnvSpec, list[str]]:
-    """The flat arrays of several datasets, concatenated (each file's last row ends an episode)."""
+def load_trajectories(pairs, env: str, loaded: tuple | None = None) -> tuple[dict, EnvSpec, list[str]]:
+    """The flat arrays of several datasets, concatenated (each file's last row ends an episode). `loaded` is
+    `load_arrays`' result for a file the caller has read already: a pair that resolves to that file reuses it."""
     parts, spec, files = [], None, []
     for name, path in pairs:
-        arrays, this_spec, source, _ = load_arrays(name, path, env)
+        if loaded and os.path.realpath(resolve_dataset(name, path, env)[0]) == os.path.realpath(loaded[2]):
+            arrays, this_spec, source, _ = loaded
+        else:
+            arrays, this_spec, source, _ = load_arrays(name, path, env)
         if spec is not None and this_spec != spec:
             raise ValueError(f"world model datasets mix environments: {spec.name} and {this_spec.name} ({source})")
         spec = this_spec
@@ -128,16 +135,25 @@ def load_trajectories(pairs, env: str) -> tuple[dict, EnvSpec, list[str]]:
 
 # Settings that do not change the trained model: where it is cached, and the order of the LSTM's operations.
 NOT_FINGERPRINTED = ("cache_dir", "lstm_schedule")
+# Where the training data are found: the key holds the data's content instead (`data_digest`).
+DATA_LOCATIONS = ("datasets", "dataset_paths")
 
 
-def fingerprint(wm: WorldModelConfig, files: list[str], env: str) -> str:
-    """What a cached model depends on: its settings (not those in NOT_FINGERPRINTED) and its files' identities."""
-    settings = {k: v for k, v in dataclasses.asdict(wm).items() if k not in NOT_FINGERPRINTED}
-    stats = []
-    for f in files:
-        st = os.stat(f if os.path.isfile(f) else os.path.join(f, "data", "main_data.hdf5"))
-        stats.append((os.path.abspath(f), st.st_size, int(st.st_mtime)))
-    blob = json.dumps({"env": env, "settings": settings, "files": stats}, sort_keys=True)
+def data_digest(arrays: dict) -> str:
+    """sha256 of the arrays a model trains on: every array's name, dtype, shape and bytes, in name order."""
+    digest = hashlib.sha256()
+    for key in sorted(arrays):
+        value = np.ascontiguousarray(arrays[key])
+        digest.update(json.dumps([key, value.dtype.str, list(value.shape)]).encode())
+        digest.update(value.data)
+    return digest.hexdigest()
+
+
+def fingerprint(wm: WorldModelConfig, digest: str, env: str) -> str:
+    """What a cached model depends on: its settings (not those in NOT_FINGERPRINTED or DATA_LOCATIONS), its
+    environment and the content of its training data (`data_digest` of the merged arrays)."""
+    settings = {k: v for k, v in dataclasses.asdict(wm).items() if k not in NOT_FINGERPRINTED + DATA_LOCATIONS}
+    blob = json.dumps({"env": env, "settings": settings, "data": digest}, sort_keys=True)
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
 
@@ -382,26 +398,27 @@ def load(folder: Path, lstm_schedule: str = "layers") -> tuple[WorldModel, World
     return wm, spec, json.loads((folder / "report.json").read_text())
 
 
-def world_model_for(config: TrainConfig, wm_cfg: WorldModelConfig, log=print):
-    """The cached world model for this config's environment and datasets, trained first if needed."""
+def world_model_for(config: TrainConfig, wm_cfg: WorldModelConfig, log=print, loaded: tuple | None = None):
+    """The cached world model for this config's environment and datasets, trained first if needed. The data are
+    read (once) to find the cache entry: `loaded` is `load_arrays`' result for the run's own dataset when the
+    caller has read it, reused if the world model trains on that file too."""
     pairs = sources(config, wm_cfg)
     env = config.env or (parse_dataset_name(config.dataset)[0].name if config.dataset and not
                          config.dataset.startswith("minari:") else "")
     try:
-        resolved = [resolve_dataset(name, path, env) for name, path in pairs]  # locates files, reads nothing
+        arrays, spec_env, files = load_trajectories(pairs, env, loaded)
     except DatasetError as error:
         raise DatasetError(f"world model training data ({pairs}): {error} To train it on other files, set "
                            f"--world_model.datasets '[]' --world_model.dataset_paths '[a.hdf5,b.hdf5]'.") from error
-    files = [str(path) for path, _ in resolved]
-    env_name = env or next((spec.name for _, spec in resolved if spec is not None), "world")
-    folder = Path(wm_cfg.cache_dir).expanduser() / f"{env_name}-{fingerprint(wm_cfg, files, env_name)}"
+    digest = data_digest(arrays)
+    folder = Path(wm_cfg.cache_dir).expanduser() / f"{spec_env.name}-{fingerprint(wm_cfg, digest, spec_env.name)}"
     if (folder / "model.msgpack").exists():
         log(f"reusing the world model in {folder}")
         wm, spec, report = load(folder, resolve_schedule(wm_cfg.lstm_schedule))
         return wm, spec, report, folder
-    arrays, spec_env, files = load_trajectories(pairs, env)
     wm, spec, report = fit(wm_cfg, arrays, spec_env, log)
     report["datasets"] = files
+    report["data_sha256"] = digest
     save(folder, wm, spec, report)
     log(f"world model saved to {folder}")
     return wm, spec, report, folder
