@@ -69,16 +69,16 @@ def collect(env: str, policy: str, steps: int, out: str, noise: float = 0.0, wor
     arrays = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
     path = Path(out)
     path.parent.mkdir(parents=True, exist_ok=True)
+    # No creation times in the file (h5py's default, kept whatever the default becomes): the same command and seed
+    # write the same bytes (tests/test_collect.py).
+    datasets = {**{k: arrays[k] for k in ("observations", "actions", "rewards", "terminals", "timeouts",
+                                          "next_observations")},
+                "infos/qpos": arrays["qpos"], "infos/qvel": arrays["qvel"], "metadata/env": spec.gym_id,
+                "metadata/policy": str(policy), "metadata/noise": noise, "metadata/seed": seed,
+                "metadata/workers": len(jobs)}
     with h5py.File(path, "w") as f:
-        for key in ("observations", "actions", "rewards", "terminals", "timeouts", "next_observations"):
-            f.create_dataset(key, data=arrays[key])
-        f.create_dataset("infos/qpos", data=arrays["qpos"])
-        f.create_dataset("infos/qvel", data=arrays["qvel"])
-        f.create_dataset("metadata/env", data=spec.gym_id)
-        f.create_dataset("metadata/policy", data=str(policy))
-        f.create_dataset("metadata/noise", data=noise)
-        f.create_dataset("metadata/seed", data=seed)
-        f.create_dataset("metadata/workers", data=len(jobs))
+        for key, value in datasets.items():
+            f.create_dataset(key, data=value, track_times=False)
     return path
 
 

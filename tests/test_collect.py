@@ -48,6 +48,28 @@ def test_collection_is_reproducible(tmp_path):
         np.testing.assert_array_equal(fa["observations"][()], fb["observations"][()])
 
 
+def test_collecting_again_with_the_same_command_and_seed_gives_the_same_file(tmp_path):
+    """Two collections into two paths, of a random-policy hopper file and of an exported actor's with action noise,
+    are byte-identical files (hdf5 holds no creation times: the collector writes with track_times=False), so also
+    their arrays; another seed is other data. A collected dataset can be made again instead of copied."""
+    actor = DeterministicActor(3, (16, 16))
+    export_actor(actor.init(jax.random.PRNGKey(0), jnp.zeros((1, 11))), np.zeros(11, np.float32),
+                 np.ones(11, np.float32), tmp_path / "actor.npz")
+    for policy, noise in (("random", 0.0), (str(tmp_path / "actor.npz"), 0.1)):
+        a, b, c = (tmp_path / name / "hopper.hdf5" for name in ("a", "b", "c"))
+        collect("hopper", policy, 2000, str(a), noise=noise, seed=5)
+        collect("hopper", policy, 2000, str(b), noise=noise, seed=5)
+        collect("hopper", policy, 2000, str(c), noise=noise, seed=6)
+        assert a.read_bytes() == b.read_bytes(), policy
+        with h5py.File(a) as fa, h5py.File(b) as fb, h5py.File(c) as fc:
+            keys = ["observations", "actions", "rewards", "terminals", "timeouts", "next_observations",
+                    "infos/qpos", "infos/qvel", *(f"metadata/{k}" for k in ("env", "policy", "noise", "seed",
+                                                                             "workers"))]
+            for key in keys:
+                np.testing.assert_array_equal(fa[key][()], fb[key][()], err_msg=key)
+            assert not np.array_equal(fa["observations"][()], fc["observations"][()])
+
+
 def test_sac_npz_policy_follows_the_documented_format(tmp_path):
     path, w = sac_npz(tmp_path / "p.npz")
     policy = load_policy(path, 11, 3)
