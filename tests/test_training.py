@@ -91,6 +91,8 @@ def test_nan_loss_stops_the_run_and_keeps_the_last_good_checkpoint(tmp_path, hop
 def test_bad_schedule_is_rejected(tmp_path, hopper_random_file):
     with pytest.raises(ValueError, match="num_seeds must be at least 1"):
         run(tmp_path, hopper_random_file, "bad", "--num_seeds", "0")
+    with pytest.raises(ValueError, match="time_limit_minutes must be 0"):
+        run(tmp_path, hopper_random_file, "bad", "--time_limit_minutes", "-1")
 
 
 class MinuteClock:
