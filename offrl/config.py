@@ -19,12 +19,26 @@ from typing import TypeVar
 
 import pyrallis
 import pyrallis.wrappers.docstring
+import pyrallis.wrappers.field_wrapper
 import yaml
 
 # pyrallis looks up each field's help text with inspect.getsource(its dataclass), which parses the whole module
 # again for every field: about 1 s per load_config of MoReBRAC's config. The source does not change while we run.
 pyrallis.wrappers.docstring.get_attribute_docstring = functools.lru_cache(maxsize=None)(
     pyrallis.wrappers.docstring.get_attribute_docstring)
+
+# A field's help text is its comment, and argparse %-formats every help string (for "%(default)s"), so a comment
+# such as "10 % of ..." made --help crash. Escape it where pyrallis hands it to argparse: argparse's own
+# "(default: ...)" suffix is added after, and group descriptions, which argparse does not %-format, are untouched.
+_field_help = pyrallis.wrappers.field_wrapper.FieldWrapper.help
+
+
+def _escaped_field_help(self):
+    text = _field_help.fget(self)
+    return text.replace("%", "%%") if text else text
+
+
+pyrallis.wrappers.field_wrapper.FieldWrapper.help = property(_escaped_field_help, _field_help.fset)
 
 # Sections that algorithms of this project read from the shared per-dataset files.
 ALGORITHM_SECTIONS = ("rebrac", "morebrac", "world_model", "td3_bc", "iql", "sac_rnd", "more")

@@ -1,0 +1,41 @@
+"""`--help` works for every script and lists its fields.
+
+pyrallis takes each field's help text from its comment and argparse %-formats help strings, so a comment with a
+`%` used to crash `--help` (offrl/config.py escapes it). Each script's own `main(["--help"])` is the path
+`python <script> --help` takes (load_config, pyrallis, argparse), without a new interpreter's imports per script.
+"""
+
+import pytest
+
+from algorithms import iql, more, morebrac, rebrac, sac_rnd, td3_bc
+from world_model import train as world_model_train
+
+# script -> (its main, one field of each section it reads)
+SCRIPTS = {
+    "algorithms/rebrac.py": (rebrac.main, ["--rebrac.actor_bc_coef"]),
+    "algorithms/morebrac.py": (morebrac.main, ["--rebrac.actor_bc_coef", "--morebrac.salient_quantile",
+                                               "--world_model.horizon"]),
+    "algorithms/td3_bc.py": (td3_bc.main, ["--td3_bc.alpha"]),
+    "algorithms/iql.py": (iql.main, ["--iql.iql_tau"]),
+    "algorithms/sac_rnd.py": (sac_rnd.main, ["--sac_rnd.actor_beta"]),
+    "algorithms/more.py": (more.main, ["--td3_bc.alpha", "--more.K_pen", "--world_model.horizon"]),
+    "world_model.train": (world_model_train.main, ["--world_model.horizon"]),
+}
+
+
+@pytest.mark.parametrize("script", list(SCRIPTS))
+def test_help_lists_the_fields(script, capsys):
+    main, fields = SCRIPTS[script]
+    with pytest.raises(SystemExit) as exit_info:
+        main(["--help"])
+    assert exit_info.value.code in (0, None)
+    out = capsys.readouterr().out
+    for flag in ["--num_seeds", "--normalize_states", *fields]:
+        assert flag in out, f"{script} --help does not list {flag}"
+
+
+def test_a_percent_sign_in_a_comment_is_printed_as_written(capsys):
+    with pytest.raises(SystemExit):
+        morebrac.main(["--help"])
+    assert "top and bottom 10 % of a round's accepted rewards" in " ".join(capsys.readouterr().out.split())
+
