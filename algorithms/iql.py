@@ -72,6 +72,7 @@ class IQLParams:
 
 @dataclass
 class IQLConfig(TrainConfig):
+    normalize_states: bool = True  # CORL's IQL normalises states (normalize: true in every Gym config)
     iql: IQLParams = field(default_factory=IQLParams)
 
 

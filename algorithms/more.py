@@ -13,7 +13,8 @@ MORE's parts and defaults:
     replay          real and synthetic transitions mixed 1:1 in every batch from the first update: no prioritised
                     part and no offline-only warm-up (MoReBRAC's curriculum)
     actor-critic    TD3+BC (`algorithms/td3_bc.py`, its `td3_bc` section of the same config file: alpha 2.5,
-                    2 x 256 networks, Adam 3e-4, batch 256)
+                    2 x 256 networks, Adam 3e-4, batch 256) on normalised states, as TD3+BC (MoReBRAC's
+                    ReBRAC trains on raw states); MOREConfig derives from TrainConfig and sets it explicitly
 
 Choices where the adaptation is not spelled out: thresholds, rollout counts and lengths, synthesis cadence and the
 synthetic buffer's size are MoReBRAC's defaults (quantile thresholds calibrated on the training dataset), so the two
@@ -43,6 +44,7 @@ class MOREParams(MoReBRACParams):
 
 @dataclass
 class MOREConfig(TrainConfig):
+    normalize_states: bool = True  # TD3+BC's actor-critic, so TD3+BC's normalised states (not MoReBRAC's raw ones)
     td3_bc: TD3BCParams = field(default_factory=TD3BCParams)
     more: MOREParams = field(default_factory=MOREParams)
     world_model: WorldModelConfig = field(default_factory=WorldModelConfig)

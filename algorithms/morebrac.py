@@ -4,7 +4,8 @@
 
 Stage 1 trains (or reuses from its cache) the world model of the config's `world_model` section
 (`world_model/train.py`). Stage 2 is this script: ReBRAC's actor-critic (imported from `algorithms/rebrac.py`,
-with the same per-dataset betas) learns from a replay buffer of three parts,
+with the same per-dataset betas, and like it on raw states unless `--normalize_states true`; the world model
+keeps its own normalisation) learns from a replay buffer of three parts,
 
     offline    the dataset
     synthetic  a FIFO ring of vetted synthetic transitions
@@ -76,6 +77,7 @@ class MoReBRACParams:
 
 @dataclass
 class MoReBRACConfig(TrainConfig):
+    normalize_states: bool = False  # the policy sees raw states, as ReBRAC's (the world model normalises its own)
     rebrac: ReBRACParams = field(default_factory=ReBRACParams)
     morebrac: MoReBRACParams = field(default_factory=MoReBRACParams)
     world_model: WorldModelConfig = field(default_factory=WorldModelConfig)
@@ -84,7 +86,7 @@ class MoReBRACConfig(TrainConfig):
 class MoReBRACData(NamedTuple):
     """Everything the jitted epoch reads, passed as one unbatched argument shared by all seeds."""
 
-    offline: Transitions  # policy-normalised, as ReBRAC's
+    offline: Transitions  # in the policy's state normalisation (none by default), as ReBRAC's
     trajectories: Trajectories  # the same dataset in the world model's normalisation, for rollout starts
     world_model: WorldModel
 

@@ -2,7 +2,12 @@
 
 TD3+BC with a per-dataset BC weight in the actor (beta1, `actor_bc_coef`) and in the critic target (beta2,
 `critic_bc_coef`), LayerNorm critics, large batches, and the actor's Q term normalised by 1 / mean|Q|. Defaults
-follow CORL's JAX implementation; per-dataset betas live in configs/<env>_<dataset>.yaml.
+are those of CORL's JAX implementation and its Gym configs (corl-team/CORL algorithms/offline/rebrac.py,
+configs/offline/rebrac/<env>/<dataset>_v2.yaml): Adam 1e-3 for actor and critics, 3 x 256 networks, LayerNorm in
+the two critics and not in the actor, batch 1024, gamma 0.99, tau 5e-3, policy noise 0.2 clipped at 0.5,
+policy_freq 2, normalize_q, 1000 epochs x 1000 updates, raw states (`normalize_states: false` in every Gym config;
+`--normalize_states true` normalises them) and raw rewards. The per-dataset betas are CORL's, in
+configs/<env>_<dataset>.yaml; tests/test_corl_settings.py checks all of these per dataset.
 
     python algorithms/rebrac.py --config configs/walker2d_medium.yaml [--num_seeds 5] [--rebrac.actor_bc_coef 0.1]
 
@@ -48,6 +53,7 @@ class ReBRACParams:
 
 @dataclass
 class ReBRACConfig(TrainConfig):
+    normalize_states: bool = False  # raw states, as CORL's ReBRAC (normalize_states: false in every Gym config)
     rebrac: ReBRACParams = field(default_factory=ReBRACParams)
 
 

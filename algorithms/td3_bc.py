@@ -53,6 +53,7 @@ class TD3BCParams:
 
 @dataclass
 class TD3BCConfig(TrainConfig):
+    normalize_states: bool = True  # CORL's TD3+BC normalises states (normalize: true in every Gym config)
     td3_bc: TD3BCParams = field(default_factory=TD3BCParams)
 
 

@@ -21,7 +21,8 @@ def run(tmp_path, data_file, name, *extra):
 
 
 def test_smoke_run_writes_its_outputs(tmp_path, hopper_random_file):
-    summary = run(tmp_path, hopper_random_file, "smoke")
+    # ReBRAC trains on raw states by default (as CORL); normalised ones here, so the export carries a normaliser.
+    summary = run(tmp_path, hopper_random_file, "smoke", "--normalize_states", "true")
     folder = tmp_path / "smoke"
     for name in ("config.yaml", "metrics.jsonl", "final_scores.json", "checkpoint.msgpack", "learning_curve.png",
                  "actor_seed0.npz", "actor_seed1.npz"):
