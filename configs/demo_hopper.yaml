@@ -12,7 +12,7 @@ wandb_mode: offline
 
 rebrac:
   batch_size: 256
-  actor_bc_coef: 0.001  # hopper-random's published betas
+  actor_bc_coef: 0.001  # CORL's hopper-random betas (configs/offline/rebrac/hopper/random_v2.yaml)
   critic_bc_coef: 0.01
 
 world_model:  # no datasets listed: trained on the run's own dataset

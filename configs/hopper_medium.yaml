@@ -1,10 +1,11 @@
 # D4RL hopper-medium-v2. Shared fields first, then one section per algorithm.
 dataset: hopper-medium-v2
 
-# ReBRAC (algorithms/rebrac.py): beta1 / beta2 as published for this dataset (ReBRAC paper, CORL configs).
+# ReBRAC (algorithms/rebrac.py): beta1 / beta2 of CORL's configs/offline/rebrac/hopper/medium_v2.yaml; its other
+# settings are ReBRACConfig's defaults (tests/test_corl_settings.py checks them all).
 rebrac:
   actor_bc_coef: 0.01
-  critic_bc_coef: 0.001
+  critic_bc_coef: 0.01
 
 # World model (world_model/train.py): trained once per environment on these datasets and cached; every
 # hopper config lists the same ones, so they share it. Sizes and training settings: WorldModelConfig.

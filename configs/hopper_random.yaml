@@ -1,7 +1,8 @@
 # D4RL hopper-random-v2. Shared fields first, then one section per algorithm.
 dataset: hopper-random-v2
 
-# ReBRAC (algorithms/rebrac.py): beta1 / beta2 as published for this dataset (ReBRAC paper, CORL configs).
+# ReBRAC (algorithms/rebrac.py): beta1 / beta2 of CORL's configs/offline/rebrac/hopper/random_v2.yaml; its other
+# settings are ReBRACConfig's defaults (tests/test_corl_settings.py checks them all).
 rebrac:
   actor_bc_coef: 0.001
   critic_bc_coef: 0.01

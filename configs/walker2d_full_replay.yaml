@@ -1,7 +1,8 @@
 # D4RL walker2d-full-replay-v2. Shared fields first, then one section per algorithm.
 dataset: walker2d-full-replay-v2
 
-# ReBRAC (algorithms/rebrac.py): beta1 / beta2 as published for this dataset (ReBRAC paper, CORL configs).
+# ReBRAC (algorithms/rebrac.py): beta1 / beta2 of CORL's configs/offline/rebrac/walker2d/full_replay_v2.yaml; its other
+# settings are ReBRACConfig's defaults (tests/test_corl_settings.py checks them all).
 rebrac:
   actor_bc_coef: 0.01
   critic_bc_coef: 0.01

@@ -93,7 +93,7 @@ def test_command_line_overrides_every_level(tmp_path):
                                                   "--rebrac.actor_bc_coef=0.5", "--rebrac.critic_layer_norm",
                                                   "false"])
     assert (config.num_seeds, config.rebrac.actor_bc_coef, config.rebrac.critic_layer_norm) == (7, 0.5, False)
-    assert config.rebrac.critic_bc_coef == 0.001  # from the file
+    assert config.rebrac.critic_bc_coef == 0.01  # from the file
 
 
 def test_unknown_keys_are_errors(tmp_path):
