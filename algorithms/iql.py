@@ -9,13 +9,15 @@ Three fits from the dataset's own actions, never querying the policy off-data:
            (`beta` the inverse temperature; the deterministic variant uses w ||pi(s) - a||^2 instead)
 then a Polyak update of the Q target. Evaluation acts with the actor's mean, tanh(MLP(s)).
 
-Defaults are CORL's PyTorch IQL (corl-team/CORL, algorithms/offline/iql.py, and its D4RL locomotion configs):
-iql_tau 0.7, beta 3.0, Polyak tau 0.005, gamma 0.99, batch 256, Adam 3e-4 for V, Q and the actor, the actor's
-learning rate cosine-annealed to 0 over all updates (num_epochs x updates_per_epoch, 1M by default), two 256-unit
-ReLU hidden layers everywhere, a Gaussian actor with a tanh mean and a state-independent log std (clipped to
-[-20, 2]), normalised states and rewards scaled by 1000 / (max - min episode return). CORL's per-dataset
+Defaults are CORL's PyTorch IQL (corl-team/CORL, algorithms/offline/iql.py, and its Gym configs
+configs/offline/iql/<env>/<dataset>_v2.yaml): iql_tau 0.7, beta 3.0, Polyak tau 0.005, gamma 0.99, batch 256, Adam
+3e-4 for V, Q and the actor, the actor's learning rate cosine-annealed to 0 over all updates (num_epochs x
+updates_per_epoch, 1M by default), two 256-unit ReLU hidden layers everywhere, a Gaussian actor with a tanh mean
+and a state-independent log std (clipped to [-20, 2]), normalised states and raw rewards. CORL's per-dataset
 exceptions are config fields, set in the dataset's YAML: hopper-medium and hopper-medium-replay use the
-deterministic actor (`iql_deterministic: true`), hopper-medium-expert uses `beta: 6.0` and `iql_tau: 0.5`.
+deterministic actor (`iql_deterministic: true`), rewards scaled by 1000 / (max - min episode return)
+(`normalize_reward: true`) and Polyak tau 0.001 (`tau: 0.001`); hopper-medium-expert uses `beta: 6.0` and
+`iql_tau: 0.5`. Every other Gym dataset keeps the defaults. tests/test_corl_settings.py checks all 18 datasets.
 
 Choices:
 - Update order is CORL's, and so are the networks each loss reads: V(s') for the Q target and V(s) in the
@@ -24,7 +26,7 @@ Choices:
   step's starting state; the Polyak update comes last.
 - Networks use PyTorch's default nn.Linear initialisation (kernel and bias uniform in +-1/sqrt(fan_in)), as CORL's
   IQL does (offrl.networks with torch_init, not its CORL-JAX default); the actor's initial log std is 0.
-- The reward scale uses `Dataset.episode_returns`: episodes end at the file's terminal or time-out flags, the
+- The reward scale (where `normalize_reward` is on) uses `Dataset.episode_returns`: episodes end at the file's terminal or time-out flags, the
   time-out step's reward counts, and a cut final episode counts too. CORL's return_reward_range instead splits
   D4RL's qlearning_dataset (time-out steps already dropped) at terminals or every 1000 transitions, so after a
   time-out its episodes are shifted by a step or more into the next one, and it leaves out the unfinished last
@@ -67,7 +69,7 @@ class IQLParams:
     beta: float = 3.0  # beta: inverse temperature of the advantage weights
     max_weight: float = 100.0  # advantage weights exp(beta A) are clipped here (CORL's EXP_ADV_MAX)
     iql_deterministic: bool = False  # tanh-MLP actor with advantage-weighted MSE instead of the Gaussian
-    normalize_reward: bool = True  # rewards x 1000 / (max - min episode return of the dataset)
+    normalize_reward: bool = False  # true: rewards x 1000 / (max - min episode return of the dataset)
 
 
 @dataclass

@@ -28,7 +28,8 @@ morebrac:
 
 # TD3+BC (algorithms/td3_bc.py), and MORE's actor-critic (algorithms/more.py): one setting for all
 # datasets, TD3BCParams' defaults. MORE's own part is MOREParams' defaults.
-# IQL (algorithms/iql.py): CORL's settings (IQLParams); CORL's per-dataset exceptions only.
+# IQL (algorithms/iql.py): CORL's configs/offline/iql/halfcheetah/medium_replay_v2.yaml; IQLParams' defaults are the
+# values CORL sets on most datasets, and this section holds only where the file differs from them.
 iql: {}
 
 # SAC-RND (algorithms/sac_rnd.py): beta per dataset from CORL's configs/sac_rnd (the authors' runs).
