@@ -5,7 +5,9 @@
 Defaults are those of CORL's PyTorch script (corl-team/CORL algorithms/offline/td3_bc.py), the paper's: alpha
 2.5, Adam 3e-4 for actor and critics, batch 256, gamma 0.99, tau 5e-3, policy noise 0.2 clipped at 0.5, policy_freq
 2, 2 x 256 ReLU networks, normalised states (the shared loader's, std + 1e-3 as CORL), max action 1, and 1M updates
-(the shared 1000 epochs x 1000). The per-dataset YAML files need no `td3_bc:` section: one setting for all.
+(the shared 1000 epochs x 1000). CORL's Gym configs (configs/offline/td3_bc/<env>/<dataset>_v2.yaml) set the same
+values for all 18 datasets (alpha 2.5, normalize true, normalize_reward false: rewards are never scaled here), so
+the per-dataset YAML files need no `td3_bc:` section; tests/test_corl_settings.py checks every dataset.
 
 TD3+BC is ReBRAC's actor-critic (algorithms/rebrac.py; ReBRAC is TD3+BC revisited) and reuses all of it (target
 policy smoothing, twin critics, the sum of their MSEs, the delayed actor and Polyak targets as a scan structure,

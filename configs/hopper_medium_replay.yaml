@@ -1,8 +1,8 @@
 # D4RL hopper-medium-replay-v2. Shared fields first, then one section per algorithm.
 dataset: hopper-medium-replay-v2
 
-# ReBRAC (algorithms/rebrac.py): beta1 / beta2 of CORL's configs/offline/rebrac/hopper/medium_replay_v2.yaml; its other
-# settings are ReBRACConfig's defaults (tests/test_corl_settings.py checks them all).
+# ReBRAC (algorithms/rebrac.py): beta1 / beta2 of CORL's configs/offline/rebrac/hopper/medium_replay_v2.yaml.
+# Its other training settings are ReBRACConfig's defaults, equal to the file's (tests/test_corl_settings.py).
 rebrac:
   actor_bc_coef: 0.05
   critic_bc_coef: 0.5
@@ -26,8 +26,9 @@ morebrac:
   l_p: q0.5
   K_pen: 1.0
 
-# TD3+BC (algorithms/td3_bc.py), and MORE's actor-critic (algorithms/more.py): one setting for all
-# datasets, TD3BCParams' defaults. MORE's own part is MOREParams' defaults.
+# TD3+BC (algorithms/td3_bc.py), and MORE's actor-critic (algorithms/more.py): TD3BCParams' defaults, which
+# are what CORL's configs/offline/td3_bc/hopper/medium_replay_v2.yaml sets (all 18 files agree). MORE's own part is
+# MOREParams' defaults.
 # IQL (algorithms/iql.py): CORL's configs/offline/iql/hopper/medium_replay_v2.yaml; IQLParams' defaults are the
 # values CORL sets on most datasets, and this section holds only where the file differs from them.
 iql:
@@ -35,7 +36,8 @@ iql:
   normalize_reward: true
   tau: 0.001
 
-# SAC-RND (algorithms/sac_rnd.py): beta per dataset from CORL's configs/sac_rnd (the authors' runs).
+# SAC-RND (algorithms/sac_rnd.py): beta of configs/sac_rnd/hopper/medium_replay_v2.yaml on tinkoff-ai/CORL's branch
+# howuhh/sac-rnd (the authors' runs); its other training settings are SACRNDConfig's defaults, equal to the file's.
 sac_rnd:
   actor_beta: 8.0
   critic_beta: 8.0
