@@ -17,13 +17,14 @@ the horizon's autoregressive steps.
 
 The encoder is L stacked LSTM layers whose parameters are stacked (`StackedLSTM`); its cells compute Flax's
 `OptimizedLSTMCell` (gates i, f, g, o; the bias on the recurrent side; lecun-normal input and per-gate orthogonal
-recurrent kernels, zero biases), and `stack_cell_params` converts parameters saved in the per-cell layout of earlier
-versions. Cell (layer l, position t) needs only (l - 1, t), its input, and (l, t - 1), its recurrent state, so the
-cells can run in two orders, chosen by `DynamicsSpec.lstm_schedule` (`world_model.lstm_schedule`). Both compute the
-same function of the same parameters (up to float32 rounding): the schedule is not part of the trained model.
+recurrent kernels, zero biases), and `stack_cell_params` converts parameters saved in the per-cell layout (one
+`OptimizedLSTMCell` per layer) to the stacked one, so models cached in that layout still load. Cell (layer l,
+position t) needs only (l - 1, t), its input, and (l, t - 1), its recurrent state, so the cells can run in two
+orders, chosen by `DynamicsSpec.lstm_schedule` (`world_model.lstm_schedule`). Both compute the same function of
+the same parameters (up to float32 rounding): the schedule is not part of the trained model.
 
     "layers" ("auto" on CPU) position by position, all layers for each position in turn, each cell its own input
-                             and recurrent matmuls: the order of the per-cell encoder this replaced, n * L (100 at
+                             and recurrent matmuls: the order of a loop of `OptimizedLSTMCell`s, n * L (100 at
                              the defaults) dependent cells. `prefix` runs n - 1 positions, `last` and `step` one.
     "wavefront"              on diagonals: every cell with the same l + t runs at once, so a window of n positions
                              takes n + L - 1 sequential steps (19) instead of n * L, each one batched matmul over the
@@ -37,12 +38,11 @@ same function of the same parameters (up to float32 rounding): the schedule is n
 
 The wavefront is meant for GPUs: there the per-cell encoder is latency-bound (100 tiny dependent matmul pairs, each
 a kernel launch), and stage-1 training runs it `horizon` times per step plus its backward pass, so its time should
-follow the number of sequential steps and kernels rather than the FLOPs, which are the same. On an H200 it does: a
-stage-1 training step at batch 256 takes 9.0 ms against 21.6 ms (`bench/stage1_step.py`, 2026-12-15). On a 2-core
-CPU, which is not latency-bound, the wavefront compiles a training step faster (about 0.67x) but runs it slower
-(1.2-1.3x), and candidate vetting is slower both to compile and to run. Hence configs default to "auto"
-(`resolve_schedule`): "layers" on a CPU, "wavefront" elsewhere. Candidate vetting has not been compared on a GPU;
-`bench/lstm_wavefront.py` compares the two on any device.
+follow the number of sequential steps and kernels rather than the FLOPs, which are the same. A CPU is not
+latency-bound in this way, and there the fewer, larger operations of the wavefront do not pay for themselves.
+Hence configs default to "auto" (`resolve_schedule`): "layers" on a CPU, "wavefront" elsewhere.
+`bench/stage1_step.py` and `bench/lstm_wavefront.py` compare the two on any device; docs/benchmarks.md has the
+measurements.
 
 With `refinement=False` (MORE's simulator) there is no GRU: the same head reads [dropout(enc_t), coarse_t]
 directly, so the model is the LSTM encoder with an MLP head, and no state is carried between steps.
@@ -71,10 +71,10 @@ def check_schedule(value, field: str, allow_auto: bool = False) -> None:
 def resolve_schedule(value: str) -> str:
     """A config's schedule made concrete: "auto" is "layers" on a CPU and "wavefront" on an accelerator.
 
-    Measured: on a 2-core CPU "layers" runs a stage-1 training step 1.2-1.3x faster; on an H200 "wavefront" runs
-    it 2.4x faster (9.0 against 21.6 ms at batch 256, bench/stage1_step.py; docs/benchmarks.md). Other
-    accelerators are unmeasured and get "wavefront" too. The choice never changes the model, only its speed. Any
-    other value is returned as is: the config has checked it, and DynamicsSpec checks it again."""
+    "layers" is the faster for a stage-1 training step on a CPU and "wavefront" on a GPU (docs/benchmarks.md has
+    the measurements and the devices); every accelerator gets "wavefront". The choice never changes the model,
+    only its speed. Any other value is returned as is: the config has checked it, and DynamicsSpec checks it
+    again."""
     if value != "auto":
         return value
     return "layers" if jax.default_backend() == "cpu" else "wavefront"
@@ -167,8 +167,7 @@ class StackedLSTM(nn.Module):
     def _per_layer(self):
         """The stacked parameters as per-layer lists (input kernels, recurrent kernels, biases), split once per
         call: the gradient of a split is one concatenation, where indexing a layer in every cell gives every
-        cell's gradient its own full-size padded add (measured on a 2-core CPU: a training step 1.23x slower than
-        with the per-cell parameters of earlier versions, 1.06x with the split)."""
+        cell's gradient its own full-size padded add (docs/benchmarks.md has the training-step times of both)."""
         unstack = lambda a: [x[0] for x in jnp.split(a, a.shape[0])]
         hidden = unstack(self.hidden_kernel) if self.layers > 1 else []
         return [self.input_kernel, *hidden], unstack(self.recurrent_kernel), unstack(self.bias)

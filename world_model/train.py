@@ -64,7 +64,7 @@ class WorldModelConfig:
     # position in turn) or "wavefront" (diagonals of layer + position: 19 sequential steps instead of 100 at the
     # defaults). Both compute the same function of the same parameters, so the cache key leaves it out and a cached
     # model runs with the current value. "auto" picks per device (dynamics.resolve_schedule): "layers" on a CPU,
-    # where it trains 1.2-1.3x faster, "wavefront" on an accelerator, where it trained 2.4x faster on an H200.
+    # "wavefront" on an accelerator, the faster of the two on each (docs/benchmarks.md).
     lstm_schedule: str = "auto"
     refinement: bool = True  # the GRU refinement module; False gives MORE's LSTM-only simulator
     dropout: float = 0.1
@@ -392,7 +392,7 @@ def load(folder: Path, lstm_schedule: str = "layers") -> tuple[WorldModel, World
     template = WorldModel(dyn, vae, jnp.zeros(d.obs_dim), jnp.zeros(d.obs_dim),
                           DeltaStats(jnp.zeros(d.obs_dim), jnp.zeros(d.obs_dim), jnp.zeros(()), jnp.zeros(())))
     state = flax.serialization.msgpack_restore((folder / "model.msgpack").read_bytes())
-    # Models cached before the stacked LSTM parameters hold one OptimizedLSTMCell per layer: same numbers.
+    # A model cached in the per-cell layout (one OptimizedLSTMCell per layer) loads too: the same numbers.
     state["dynamics_params"] = stack_cell_params(state["dynamics_params"], d.lstm_layers)
     wm = flax.serialization.from_state_dict(template, state)
     return wm, spec, json.loads((folder / "report.json").read_text())
