@@ -13,11 +13,8 @@
 # 4. per-dataset validation R^2 and filter pass rates (bench/vetting_report.py);
 # 5. ReBRAC and MoReBRAC, 3 seeds each on the medium dataset (EPOCHS x 1000 updates), then the filter pass rates of
 #    the trained MoReBRAC actor's rollouts.
-# Timings run alone on the GPU; the two training runs of step 5 run one after the other.
-# Status: steps 1-3 ran on an H100 on 2026-12-15 inside a differently arranged call (its figures are in
-# docs/benchmarks.md); this script as written has not run end to end on a GPU. profile_rebrac.py ran on an H100
-# in the third session; lstm_wavefront.py has not finished on a GPU (bench/stage1_step.py compared the schedules'
-# training step on an H200 in the eighth).
+# Timings run alone on the GPU; the two training runs of step 5 run one after the other. docs/benchmarks.md says
+# which of these figures exist and which are still to be measured.
 set -euo pipefail
 : "${POLICY:?set POLICY to a SAC policy npz in the npz format of offrl.policies}"
 OUT=${OUT:-gpu_report}; D=${DATA:-$OUT/data}; EPOCHS=${EPOCHS:-1000}; WM_MINUTES=${WM_MINUTES:-5}

@@ -16,8 +16,8 @@ run time over `--repeats` calls (the schedules take turns, one call each per rou
 and the number of instructions in the optimised HLO (lines of `compile().as_text()` with ' = ', all computations:
 a proxy for kernel launches, counted once per loop body, so the horizon's scan body is counted once), and of them
 the dots; then the ratios wavefront / layers, and how far apart the two schedules' outputs are. Runs on JAX's
-default backend; the first line names the device (`jax.devices()[0].device_kind`). The default (10 repeats) takes
-about 3 minutes on a 2-core CPU, most of it compiling.
+default backend; the first line names the device (`jax.devices()[0].device_kind`). Most of its time is
+compiling.
 """
 
 import argparse

@@ -6,7 +6,7 @@ For each seed count it compiles the seed-vmapped epoch of `bench/rebrac_speed.py
 more epoch with `jax.profiler` and reads the trace back (`jax.profiler.ProfileData`): the device's kernel events
 give kernels per update and busy time per update; the gap to the wall-clock per update is launch latency and
 idle time. The same is done with Adam over one flat parameter vector per network (`optax.flatten`: the same
-arithmetic in fewer, larger kernels), the lever the one-seed latency reading points at. Without a GPU the trace
+arithmetic in fewer, larger kernels), a lever when an update is many small kernels. Without a GPU the trace
 has no device plane and only the wall-clock columns are printed.
 """
 

@@ -23,12 +23,13 @@ import pyrallis.wrappers.field_wrapper
 import yaml
 
 # pyrallis looks up each field's help text with inspect.getsource(its dataclass), which parses the whole module
-# again for every field: about 1 s per load_config of MoReBRAC's config. The source does not change while we run.
+# again for every field, for every load_config (docs/benchmarks.md has the cost). The source does not change while
+# the process runs, so the lookups are cached.
 pyrallis.wrappers.docstring.get_attribute_docstring = functools.lru_cache(maxsize=None)(
     pyrallis.wrappers.docstring.get_attribute_docstring)
 
 # A field's help text is its comment, and argparse %-formats every help string (for "%(default)s"), so a comment
-# such as "10 % of ..." made --help crash. Escape it where pyrallis hands it to argparse: argparse's own
+# such as "10 % of ..." would make --help crash. Escape it where pyrallis hands it to argparse: argparse's own
 # "(default: ...)" suffix is added after, and group descriptions, which argparse does not %-format, are untouched.
 _field_help = pyrallis.wrappers.field_wrapper.FieldWrapper.help
 

@@ -23,7 +23,7 @@ def seed_keys(config) -> jax.Array:
 
 def vmap_seeds(fn: Callable, in_axes: tuple | int = 0) -> Callable:
     """`jax.vmap(fn, in_axes)` over the seed axis. With a single seed, `fn` runs unbatched and the axis is added
-    back: XLA's CPU backend runs batched matrix products of batch 1 at about half the speed of plain ones."""
+    back: XLA's CPU backend runs batched matrix products of batch 1 slower than plain ones (docs/benchmarks.md)."""
     vmapped = jax.vmap(fn, in_axes=in_axes)
 
     def call(*args):

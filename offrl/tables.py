@@ -219,8 +219,8 @@ def run_commands(todo: list[PlannedRun], jobs: int, env: dict) -> list[str]:
 
     Several processes sharing one GPU must not each preallocate JAX's default 75% of its memory, so each gets
     1 / jobs of 90% (XLA_PYTHON_CLIENT_MEM_FRACTION) unless the caller set how JAX allocates. They also compile
-    at the same time: on a GPU host a MoReBRAC run's hybrid-phase program compiles for minutes when eight do at
-    once (docs/benchmarks.md), so a few jobs, not one per run, is the setting to start from."""
+    at the same time, on the host's CPUs, and a MoReBRAC run's hybrid-phase program is a long compile: many at
+    once slow each other down (docs/benchmarks.md), so a few jobs, not one per run, is the setting to start from."""
     if not {"XLA_PYTHON_CLIENT_MEM_FRACTION", "XLA_PYTHON_CLIENT_PREALLOCATE"} & set(env):
         env = {**env, "XLA_PYTHON_CLIENT_MEM_FRACTION": f"{0.9 / jobs:.3f}"}
     waiting, running, failed = list(todo), [], []

@@ -1,7 +1,7 @@
 """`--help` works for every script and lists its fields.
 
 pyrallis takes each field's help text from its comment and argparse %-formats help strings, so a comment with a
-`%` used to crash `--help` (offrl/config.py escapes it). Each script's own `main(["--help"])` is the path
+`%` would crash `--help` unless escaped (offrl/config.py escapes it). Each script's own `main(["--help"])` is the path
 `python <script> --help` takes (load_config, pyrallis, argparse), without a new interpreter's imports per script.
 """
 

@@ -1,8 +1,8 @@
-"""Every per-dataset setting the reference configs fix equals what our scripts resolve for that dataset.
+"""Every per-dataset setting the reference configs fix equals what the scripts of algorithms/ resolve for that dataset.
 
 The tables below hold, per algorithm and per Gym dataset, the values of the reference config file named in the
 row, written as the file writes them (its keys, its values). `FIELDS` maps each key to the resolved field of
-our config (`load_config(<AlgoConfig>, <sections>, ["--config", "configs/<env>_<dataset>.yaml"])`, as the
+the project's config (`load_config(<AlgoConfig>, <sections>, ["--config", "configs/<env>_<dataset>.yaml"])`, as the
 script reads it). `COMMON` holds the keys that all 18 files of an algorithm set to the same value; they are
 checked on every dataset like the per-row ones.
 

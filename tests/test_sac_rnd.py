@@ -330,7 +330,7 @@ def test_smoke_run_writes_final_scores(tmp_path, hopper_random_file):
         "--num_epochs", "3", "--updates_per_epoch", "4", "--eval_every", "2", "--eval_episodes", "1",
         "--wandb_mode", "disabled", "--sac_rnd.hidden_dim", "16", "--sac_rnd.num_layers", "1",
         "--sac_rnd.batch_size", "32", "--sac_rnd.rnd_hidden_dim", "16", "--sac_rnd.rnd_embedding_dim", "8",
-        "--sac_rnd.rnd_num_layers", "1"])  # one seed and one layer: vmapped and deeper inits compile for minutes
+        "--sac_rnd.rnd_num_layers", "1"])  # one seed and one layer: vmapped and deeper inits compile slowly
     folder = tmp_path / "smoke"
     scores = json.loads((folder / "final_scores.json").read_text())
     assert scores["seeds"] == [0] and scores["updates"] == 12

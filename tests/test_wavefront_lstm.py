@@ -163,7 +163,7 @@ def test_the_schedules_agree(history, layers):
 
 
 def flax_cells(layers, in_features, key):
-    """Per-layer Flax OptimizedLSTMCell parameters, the layout before the stacked one."""
+    """Per-layer Flax OptimizedLSTMCell parameters: the per-cell layout that stack_cell_params converts."""
     params = {}
     for layer, k in enumerate(jax.random.split(key, layers)):
         cell = nn.OptimizedLSTMCell(HIDDEN)
