@@ -218,7 +218,7 @@ class Experiment:
             log.write(f"$ {shlex.join(command)}\n".encode())
             log.flush()
             job.process = subprocess.Popen(command, stdout=log, stderr=subprocess.STDOUT, cwd=ROOT, env=env,
-                                           start_new_session=True)
+                                           process_group=0)  # its own group: stop_all signals it and its children
         job.state, job.started = "running", time.monotonic()
         with open(self.out / "commands.sh", "a") as f:
             f.write(shlex.join(command) + "\n")
