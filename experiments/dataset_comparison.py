@@ -94,6 +94,8 @@ def parse_args(argv=None):
     parser.add_argument("--preset", default="full", choices=sorted(PRESETS))
     parser.add_argument("--algorithms", nargs="+", default=["rebrac", "morebrac", "more"],
                         choices=["rebrac", "morebrac", "more"])
+    parser.add_argument("--train_world_models", action="store_true",
+                        help="train MoReBRAC's world model even when no model-based algorithm runs (to cache it)")
     parser.add_argument("--num_seeds", type=int, default=3)
     parser.add_argument("--eval_every", type=int, default=25, help="epochs between evaluations (default 25)")
     parser.add_argument("--budget_minutes", type=float, default=0.0,
@@ -104,7 +106,8 @@ def parse_args(argv=None):
     parser.add_argument("--workers", type=int, default=0, help="collector processes per file (0: cores / 3)")
     parser.add_argument("extra", nargs="*", help="after --: overrides for every training command")
     args = parser.parse_args(argv)
-    if not args.status and (args.out is None or (args.policy is None and set(args.algorithms) != {"rebrac"})):
+    model_based = set(args.algorithms) != {"rebrac"} or args.train_world_models
+    if not args.status and (args.out is None or (args.policy is None and model_based)):
         parser.error("--out and --policy are required (the medium and mixed files need the behaviour policy)")
     return args
 
@@ -146,7 +149,8 @@ class Experiment:
     def plan(self) -> dict[str, Job]:
         a, py = self.args, sys.executable
         preset = PRESETS[a.preset]
-        kinds = KINDS if set(a.algorithms) - {"rebrac"} else (a.dataset,)
+        model_based = bool(set(a.algorithms) - {"rebrac"}) or a.train_world_models
+        kinds = KINDS if model_based else (a.dataset,)
         workers = a.workers or max(1, (os.cpu_count() or 3) // 3)
         jobs = []
         for seed, kind in enumerate(KINDS):
@@ -162,7 +166,7 @@ class Experiment:
         common = ["--config", str(ROOT / "configs" / f"{a.env}_{CONFIG_OF[a.dataset]}.yaml"), "--dataset", "",
                   "--dataset_path", str(self.data_file(a.dataset)), "--env", a.env]
         collected = tuple(j.name for j in jobs)
-        if "morebrac" in a.algorithms or "more" in a.algorithms:
+        if model_based:
             stage1 = [py, "-m", "world_model.train", *common, *self.wm_args()]
             jobs.append(Job("stage1_morebrac", stage1, collected, gpu=True))
         if "more" in a.algorithms:
