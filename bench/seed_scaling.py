@@ -43,7 +43,7 @@ def main() -> None:
             continue
         seeds = args.seeds_per_device * d
         placement = seed_placement(seeds, d)
-        keys = placement.seeds(jax.vmap(jax.random.PRNGKey)(jnp.arange(seeds)))
+        keys = placement.seeds(placement.pad(jax.vmap(jax.random.PRNGKey)(jnp.arange(seeds))))
         seconds = time_epochs(lambda k: ac.init(k, OBS_DIM, ACTION_DIM), epoch, keys, placement.replicated(data),
                               args.epochs)
         rate = seeds * args.updates / seconds

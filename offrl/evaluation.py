@@ -15,7 +15,7 @@ import numpy as np
 
 from offrl.datasets import StateNormalizer
 from offrl.envs import EnvSpec, make_env, normalized_score
-from offrl.seeds import vmap_seeds
+from offrl.seeds import padded_rows, vmap_seeds
 
 
 class Evaluator:
@@ -26,6 +26,10 @@ class Evaluator:
         self.envs = [make_env(spec) for _ in range(num_seeds * episodes)]
         mean, std = jnp.asarray(normalizer.mean), jnp.asarray(normalizer.std)
         self._act = jax.jit(vmap_seeds(lambda params, obs: act(params, (obs - mean) / std)))
+        # Acting runs at least MIN_SEEDS_PER_PROGRAM seeds (copies of the last one added): a seed acts as it does
+        # beside others (offrl/seeds.py).
+        self._rows = padded_rows(num_seeds)
+        self._real_rows = np.arange(num_seeds)
 
     def returns(self, policy_params) -> np.ndarray:
         """Undiscounted returns [num_seeds, episodes] of the policies stacked along their first axis."""
@@ -35,8 +39,9 @@ class Evaluator:
         done = np.zeros(n, bool)
         total = np.zeros(n)
         while not done.all():
-            actions = np.asarray(self._act(policy_params, obs.reshape(self.num_seeds, self.episodes, -1)))
-            actions = actions.reshape(n, -1)
+            padded = self._act(jax.tree.map(lambda x: x[self._rows], policy_params),
+                               obs.reshape(self.num_seeds, self.episodes, -1)[self._rows])
+            actions = np.asarray(padded)[self._real_rows].reshape(n, -1)
             for i in np.flatnonzero(~done):
                 next_obs, reward, terminated, truncated, _ = self.envs[i].step(actions[i])
                 obs[i] = next_obs

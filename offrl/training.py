@@ -83,8 +83,14 @@ def train(config: TrainConfig, algorithm: Algorithm, dataset: Dataset, normalize
         print(f"{config.num_seeds} seeds on {placement.num_devices} devices, "
               f"{config.num_seeds // placement.num_devices} per device")
     data = placement.replicated(data)
-    state = jax.jit(vmap_seeds(algorithm.init))(placement.seeds(seed_keys(config)))
-    state, start = run.load_checkpoint(state) if config.resume else (state, 0)
+    # The programs run the padded seed axis (offrl/seeds.py: never a batch of one); the rest of the loop sees the
+    # real seeds only (`placement.unpad`).
+    state = jax.jit(vmap_seeds(algorithm.init))(placement.seeds(placement.pad(seed_keys(config))))
+    if config.resume:
+        state, start = run.load_checkpoint(placement.unpad(state))
+        state = placement.pad(state)
+    else:
+        start = 0
     state = placement.seeds(state)
     if config.resume:
         run.truncate_metrics(start)
@@ -102,7 +108,7 @@ def train(config: TrainConfig, algorithm: Algorithm, dataset: Dataset, normalize
     for epoch in bar:
         tic = time.perf_counter()
         state, metrics = epoch_fns[epoch <= algorithm.warmup_epochs](state, data)
-        metrics = jax.device_get(metrics)
+        metrics = placement.unpad(jax.device_get(metrics))
         seconds = time.perf_counter() - tic
         for key, value in metrics.items():
             bad = ~np.isfinite(value)
@@ -118,9 +124,9 @@ def train(config: TrainConfig, algorithm: Algorithm, dataset: Dataset, normalize
         stopped = (config.time_limit_minutes > 0 and elapsed > 60 * config.time_limit_minutes
                    and epoch < config.num_epochs)
         if epoch % config.eval_every == 0 or epoch == config.num_epochs or stopped:
-            scores = evaluator(algorithm.policy_params(state))
+            scores = evaluator(placement.unpad(algorithm.policy_params(state)))
             run.log({"epoch": epoch, "updates": updates, **{f"eval/{k}": v for k, v in scores.items()}})
-            run.save_checkpoint(state, epoch)
+            run.save_checkpoint(placement.unpad(state), epoch)
             last_checkpoint = epoch
             bar.set_postfix(score=f"{scores['normalized_score'].mean():.1f}")
         if stopped:
@@ -130,9 +136,9 @@ def train(config: TrainConfig, algorithm: Algorithm, dataset: Dataset, normalize
                   f"{config.num_epochs * config.updates_per_epoch} updates; continue with --resume {run.path}")
             break
     if scores is None:  # resumed a finished run: evaluate its final state again
-        scores = evaluator(algorithm.policy_params(state))
+        scores = evaluator(placement.unpad(algorithm.policy_params(state)))
     summary = run.write_final_scores(scores, epoch, epoch * config.updates_per_epoch, stopped_at_time_limit=stopped)
-    params = algorithm.policy_params(state)
+    params = jax.device_get(placement.unpad(algorithm.policy_params(state)))
     for k in range(config.num_seeds):
         export_actor(jax.tree.map(lambda x, k=k: x[k], params), normalizer.mean, normalizer.std,
                      run.path / f"actor_seed{config.seed + k}.npz")

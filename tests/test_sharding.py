@@ -37,15 +37,18 @@ SCRIPT = textwrap.dedent("""
                                                                                               batch_size=32))
     placement = original(4)
     algo = rebrac.make_algorithm(config, 11, 3)
-    state = jax.jit(vmap_seeds(algo.init))(placement.seeds(seed_keys(config)))
+    state = jax.jit(vmap_seeds(algo.init))(placement.seeds(placement.pad(seed_keys(config))))
     data = placement.replicated(load_dataset(dataset_path=data_file).transitions)
     state, _ = jax.jit(vmap_seeds(algo.epoch, in_axes=(0, None)))(state, data)
+    # Each device holds its seed and a copy of it: no program runs a batch of one (offrl/seeds.py).
     for leaf in jax.tree.leaves(state):
-        assert len(leaf.sharding.device_set) == 4 and leaf.addressable_shards[0].data.shape[0] == 1
+        assert len(leaf.sharding.device_set) == 4 and leaf.addressable_shards[0].data.shape[0] == 2
+    assert [leaf.shape[0] for leaf in jax.tree.leaves(placement.unpad(state))] == [4] * len(jax.tree.leaves(state))
     actors = {d: [dict(np.load(f"{out}/d{d}/actor_seed{k}.npz")) for k in range(4)] for d in results}
     for d in (1, 2):
         for k in range(4):
             for name, value in actors[4][k].items():
+                # Not bit for bit: XLA's partitioned program may order some sums differently.
                 np.testing.assert_allclose(actors[d][k][name], value, rtol=1e-5, atol=1e-6, err_msg=f"{d} {k} {name}")
         np.testing.assert_allclose(results[d]["normalized_score"]["per_seed"],
                                    results[4]["normalized_score"]["per_seed"], rtol=1e-5)

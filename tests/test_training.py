@@ -171,3 +171,16 @@ def test_time_limit_stops_the_run_and_resume_continues_it(tmp_path, hopper_rando
         np.testing.assert_allclose(a[key], b[key], rtol=1e-6, atol=1e-7)
     (cell,) = group_cells(find_runs([folder])).values()
     assert cell.updates == 24 and not cell.stopped_at_time_limit
+
+
+def test_a_single_seed_run_trains_what_that_seed_trains_beside_others(tmp_path, hopper_random_file):
+    """`--num_seeds 1 --seed 1` is seed 1 of `--num_seeds 2 --seed 0`, bit for bit: actors and scores. (A lone seed
+    used to run unbatched, and XLA rounds a batch of one differently: the two drifted apart over training.)"""
+    pair = run(tmp_path, hopper_random_file, "pair", "--num_seeds", "2", "--seed", "0")
+    alone = run(tmp_path, hopper_random_file, "alone", "--num_seeds", "1", "--seed", "1")
+    assert alone["seeds"] == [1]
+    a, b = np.load(tmp_path / "pair" / "actor_seed1.npz"), np.load(tmp_path / "alone" / "actor_seed1.npz")
+    assert sorted(a) == sorted(b)
+    for key in a:
+        np.testing.assert_array_equal(a[key], b[key], err_msg=key)
+    assert alone["normalized_score"]["per_seed"] == pair["normalized_score"]["per_seed"][1:]
