@@ -44,7 +44,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from offrl.config import TrainConfig, load_config
+from offrl.config import TrainConfig, at_least, check_td_learning, in_range, load_config, positive_finite
 from offrl.datasets import Transitions
 from offrl.networks import MLP, CriticEnsemble, Learner
 from offrl.replay import sample_uniform
@@ -70,6 +70,13 @@ class IQLParams:
     max_weight: float = 100.0  # advantage weights exp(beta A) are clipped here (CORL's EXP_ADV_MAX)
     iql_deterministic: bool = False  # tanh-MLP actor with advantage-weighted MSE instead of the Gaussian
     normalize_reward: bool = False  # true: rewards x 1000 / (max - min episode return of the dataset)
+
+    def validate(self) -> None:
+        check_td_learning(self, ("actor_lr", "critic_lr", "value_lr"))
+        at_least(self, "num_critics", 1)
+        in_range(self, "iql_tau", 0, 1, low_open=True, high_open=True)
+        at_least(self, "beta", 0)
+        positive_finite(self, "max_weight")
 
 
 @dataclass

@@ -25,7 +25,7 @@ import dataclasses
 from dataclasses import dataclass, field
 from functools import partial
 
-from algorithms.morebrac import MoReBRACParams, run
+from algorithms.morebrac import MoReBRACParams, check_schedule_fits, run
 from algorithms.td3_bc import TD3BC, TD3BCParams
 from offrl.config import TrainConfig, load_config
 from world_model.train import WorldModelConfig
@@ -48,6 +48,10 @@ class MOREConfig(TrainConfig):
     td3_bc: TD3BCParams = field(default_factory=TD3BCParams)
     more: MOREParams = field(default_factory=MOREParams)
     world_model: WorldModelConfig = field(default_factory=WorldModelConfig)
+
+    def validate(self) -> None:
+        super().validate()
+        check_schedule_fits(self, self.more, "more", self.td3_bc, "td3_bc")
 
 
 def world_model_config(config: MOREConfig) -> WorldModelConfig:

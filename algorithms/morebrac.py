@@ -32,8 +32,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from algorithms.rebrac import ActorCritic, ReBRACParams, ReBRACState, make_epoch
-from offrl.config import TrainConfig, load_config
+from algorithms.rebrac import ActorCritic, ReBRACParams, ReBRACState, check_multiple, make_epoch
+from offrl.config import FieldError, TrainConfig, at_least, in_range, load_config, one_of
 from offrl.datasets import Transitions, load_arrays
 from offrl.replay import RingBuffer, sample_uniform
 from offrl.training import Algorithm, load_training_data, train
@@ -41,7 +41,7 @@ from world_model.model import WorldModel
 from world_model.rollouts import PolicyView, VettingSwitches, calibration_statistics, synthesize
 from world_model.sequences import Trajectories
 from world_model.train import WorldModelConfig, make_trajectories, trajectory_arrays, world_model_for
-from world_model.vetting import Thresholds, calibrate
+from world_model.vetting import SENSITIVITY_SCOPES, SENSITIVITY_STATISTICS, Thresholds, calibrate, parse_threshold
 
 
 @dataclass
@@ -76,6 +76,28 @@ class MoReBRACParams:
     use_prb: bool = True
     hybrid_sampling: bool = True
 
+    def validate(self) -> None:
+        """Checks of the section alone (MoReBRACConfig.validate checks it against the schedule)."""
+        for name in THRESHOLD_FIELDS:
+            try:
+                parse_threshold(getattr(self, name))
+            except ValueError as error:
+                raise FieldError(name, f"= {getattr(self, name)!r} is not a threshold: "
+                                       f"{str(error).split(': ', 1)[1]}") from None
+        one_of(self, "sensitivity_statistic", SENSITIVITY_STATISTICS)
+        one_of(self, "sensitivity_scope", SENSITIVITY_SCOPES)
+        for name in ("synth_every", "rollouts", "rollout_length", "synthetic_capacity", "salient_capacity",
+                     "perturbations", "mc_passes", "calibration_windows"):
+            at_least(self, name, 1)
+        for name in ("warmup_updates", "exploration_noise", "K_pen", "perturbation_sigma"):
+            at_least(self, name, 0)
+        in_range(self, "salient_quantile", 0, 0.5, low_open=True)
+        for name in ("offline_fraction", "synthetic_fraction", "salient_fraction"):
+            in_range(self, name, 0, 1)
+        total = self.offline_fraction + self.synthetic_fraction + self.salient_fraction
+        if abs(total - 1.0) > 1e-6:
+            raise FieldError("offline_fraction", f"+ synthetic_fraction + salient_fraction must be 1, got {total:g}")
+
 
 @dataclass
 class MoReBRACConfig(TrainConfig):
@@ -83,6 +105,10 @@ class MoReBRACConfig(TrainConfig):
     rebrac: ReBRACParams = field(default_factory=ReBRACParams)
     morebrac: MoReBRACParams = field(default_factory=MoReBRACParams)
     world_model: WorldModelConfig = field(default_factory=WorldModelConfig)
+
+    def validate(self) -> None:
+        super().validate()
+        check_schedule_fits(self, self.morebrac, "morebrac", self.rebrac, "rebrac")
 
 
 class MoReBRACData(NamedTuple):
@@ -97,6 +123,24 @@ class MoReBRACState(NamedTuple):
     agent: ReBRACState
     synthetic: RingBuffer
     salient: RingBuffer
+
+
+THRESHOLD_FIELDS = ("E_t", "E_max", "S_t", "D_t", "l_p")
+
+
+def check_schedule_fits(config: TrainConfig, p: MoReBRACParams, name: str, r, section: str) -> None:
+    """The stage-2 schedule's multiples (make_morebrac's), checked when the config is loaded, before stage 1."""
+    check_multiple(config, section)
+    if config.updates_per_epoch % p.synth_every:
+        raise FieldError("updates_per_epoch", f"must be a multiple of {name}.synth_every ({p.synth_every}), got "
+                                              f"{config.updates_per_epoch}")
+    if p.synth_every % r.policy_freq:
+        raise FieldError(f"{name}.synth_every", f"must be a multiple of {section}.policy_freq ({r.policy_freq}), "
+                                                f"got {p.synth_every}")
+    if p.warmup_updates % config.updates_per_epoch:
+        raise FieldError(f"{name}.warmup_updates", f"must be a multiple of updates_per_epoch "
+                                                   f"({config.updates_per_epoch}): warm-up epochs and hybrid epochs "
+                                                   f"are separate programs; got {p.warmup_updates}")
 
 
 def batch_counts(p: MoReBRACParams, batch_size: int) -> tuple[int, int, int]:

@@ -24,7 +24,7 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from offrl.config import TrainConfig, load_config
+from offrl.config import FieldError, TrainConfig, at_least, check_td_learning, load_config
 from offrl.datasets import Transitions
 from offrl.networks import CriticEnsemble, DeterministicActor, Learner
 from offrl.replay import sample_uniform
@@ -50,11 +50,25 @@ class ReBRACParams:
     critic_bc_coef: float = 1e-3  # beta2
     normalize_q: bool = True  # lambda = 1 / mean|Q| in the actor loss
 
+    def validate(self) -> None:
+        check_td_learning(self, ("actor_lr", "critic_lr"))
+        at_least(self, "num_critics", 1)
+        at_least(self, "policy_freq", 1)
+        for name in ("policy_noise", "noise_clip", "actor_bc_coef", "critic_bc_coef"):
+            at_least(self, name, 0)
+        if self.actor_layer_norm:
+            raise FieldError("actor_layer_norm", "must be false: the exported actors (actor_seed<k>.npz, "
+                                                 "offrl.networks.export_actor) have no LayerNorm")
+
 
 @dataclass
 class ReBRACConfig(TrainConfig):
     normalize_states: bool = False  # raw states, as CORL's ReBRAC (normalize_states: false in every Gym config)
     rebrac: ReBRACParams = field(default_factory=ReBRACParams)
+
+    def validate(self) -> None:
+        super().validate()
+        check_multiple(self, "rebrac")
 
 
 class ReBRACState(NamedTuple):
@@ -148,6 +162,14 @@ class ActorCritic(NamedTuple):
                 state, actor_info = self.update_actor(state, batch)
                 info = {**critic_info, **actor_info}
         return state, info
+
+
+def check_multiple(config: TrainConfig, section: str) -> None:
+    """updates_per_epoch must be a whole number of policy_freq groups (the epoch's scan structure)."""
+    freq = getattr(config, section).policy_freq
+    if config.updates_per_epoch % freq:
+        raise FieldError("updates_per_epoch", f"must be a multiple of {section}.policy_freq ({freq}), got "
+                                              f"{config.updates_per_epoch}")
 
 
 def make_epoch(ac: ActorCritic, updates_per_epoch: int, unroll: int = 1):

@@ -67,7 +67,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from offrl.config import TrainConfig, load_config
+from offrl.config import FieldError, TrainConfig, at_least, check_td_learning, load_config, positive_finite
 from offrl.datasets import Transitions
 from offrl.networks import CriticEnsemble, Learner, pytorch_uniform, uniform
 from offrl.replay import sample_uniform
@@ -98,12 +98,30 @@ class SACRNDParams:
     rnd_pretrain_epochs: int = 1  # epochs of `updates_per_epoch` RND updates before SAC; RND is frozen after
     rnd_switch_features: bool = True  # action as the feature stream, state as the FiLM / bilinear context
 
+    def validate(self) -> None:
+        check_td_learning(self, ("actor_lr", "critic_lr", "alpha_lr", "rnd_lr"))
+        for name in ("num_critics", "rnd_hidden_dim", "rnd_embedding_dim", "rnd_num_layers"):
+            at_least(self, name, 1)
+        for name in ("actor_beta", "critic_beta"):
+            at_least(self, name, 0)
+        positive_finite(self, "init_alpha")
+        if not self.log_std_min < self.log_std_max:
+            raise FieldError("log_std_min", f"must be below log_std_max ({self.log_std_max}), got {self.log_std_min}")
+        at_least(self, "rnd_pretrain_epochs", 1)  # the bonus divides by the error std measured in pretraining
+
 
 @dataclass
 class SACRNDConfig(TrainConfig):
     num_epochs: int = 3001  # rnd_pretrain_epochs RND epochs + 3000 SAC epochs
     normalize_states: bool = False  # the official actor and critics see raw states; RND normalises its inputs
     sac_rnd: SACRNDParams = field(default_factory=SACRNDParams)
+
+    def validate(self) -> None:
+        super().validate()
+        if self.num_epochs <= self.sac_rnd.rnd_pretrain_epochs:
+            raise FieldError("num_epochs", f"counts the RND pretraining epochs (sac_rnd.rnd_pretrain_epochs = "
+                                           f"{self.sac_rnd.rnd_pretrain_epochs}) and must be larger to train SAC at "
+                                           f"all, got {self.num_epochs}")
 
 
 # networks

@@ -31,8 +31,8 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from algorithms.rebrac import ActorCritic, ReBRACState, offline_algorithm
-from offrl.config import TrainConfig, load_config
+from algorithms.rebrac import ActorCritic, ReBRACState, check_multiple, offline_algorithm
+from offrl.config import TrainConfig, at_least, check_td_learning, load_config
 from offrl.datasets import Transitions
 from offrl.networks import CriticEnsemble, DeterministicActor
 from offrl.training import Algorithm, load_training_data, train
@@ -52,11 +52,21 @@ class TD3BCParams:
     policy_freq: int = 2  # critic updates per actor (and target) update
     alpha: float = 2.5  # alpha: lambda = alpha / mean|Q1(s, pi(s))| weighs the Q term against the BC term
 
+    def validate(self) -> None:
+        check_td_learning(self, ("actor_lr", "critic_lr"))
+        at_least(self, "policy_freq", 1)
+        for name in ("policy_noise", "noise_clip", "alpha"):
+            at_least(self, name, 0)
+
 
 @dataclass
 class TD3BCConfig(TrainConfig):
     normalize_states: bool = True  # CORL's TD3+BC normalises states (normalize: true in every Gym config)
     td3_bc: TD3BCParams = field(default_factory=TD3BCParams)
+
+    def validate(self) -> None:
+        super().validate()
+        check_multiple(self, "td3_bc")
 
 
 class TD3BC(ActorCritic):

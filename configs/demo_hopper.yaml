@@ -35,3 +35,10 @@ morebrac:
   synthetic_capacity: 50000
   salient_capacity: 5000
   calibration_windows: 2000
+
+more:  # MORE (algorithms/more.py) on the same demo: its synthesis cadence fits the 500-update epochs too
+  synth_every: 250
+  rollouts: 256
+  rollout_length: 5
+  synthetic_capacity: 50000
+  calibration_windows: 2000

@@ -6,21 +6,33 @@
 
 An algorithm reads the shared fields and its own section; the sections of other algorithms are skipped, and any
 other key is an error. Every field can be overridden on the command line (`--num_seeds 5`,
-`--rebrac.actor_bc_coef 0.1`), parsed by pyrallis against the algorithm's config dataclass.
+`--rebrac.actor_bc_coef 0.1`); pyrallis builds the options and the --help text from the config dataclass.
+
+Values mean what they say. Options are matched by their full names only (`--num_s` is an error, not num_seeds);
+booleans are true/false, yes/no or 1/0 (any case), integers are whole numbers (1.5 is refused, not truncated),
+and every config dataclass's `validate()` runs when the config is loaded (`validate_config`), before any data
+are read or models trained: an error names the field dotted, its value and where it came from.
 """
 
+import argparse
 import dataclasses
 import functools
+import math
 import os
+import re
 import sys
-import tempfile
+import typing
 from dataclasses import dataclass
 from typing import TypeVar
 
 import pyrallis
+import pyrallis.argparsing
+import pyrallis.utils
 import pyrallis.wrappers.docstring
 import pyrallis.wrappers.field_wrapper
 import yaml
+
+from offrl.envs import env_spec, parse_dataset_name
 
 # pyrallis looks up each field's help text with inspect.getsource(its dataclass), which parses the whole module
 # again for every field: about 1 s per load_config of MoReBRAC's config. The source does not change while we run.
@@ -40,6 +52,7 @@ def _escaped_field_help(self):
 
 pyrallis.wrappers.field_wrapper.FieldWrapper.help = property(_escaped_field_help, _field_help.fset)
 
+WANDB_MODES = ("online", "offline", "disabled")
 # Sections that algorithms of this project read from the shared per-dataset files.
 ALGORITHM_SECTIONS = ("rebrac", "morebrac", "world_model", "td3_bc", "iql", "sac_rnd", "more")
 
@@ -71,24 +84,37 @@ class TrainConfig:
     wandb_project: str = "morebrac"
     resume: str = ""  # a run folder: continue it from its last checkpoint with its saved config
 
+    def validate(self) -> None:
+        for name in ("num_seeds", "num_epochs", "updates_per_epoch", "scan_unroll", "eval_every", "eval_episodes"):
+            at_least(self, name, 1)
+        at_least(self, "num_devices", 0)
+        if not (math.isfinite(self.time_limit_minutes) and self.time_limit_minutes >= 0):
+            raise FieldError("time_limit_minutes", f"must be 0 (no limit) or more, got {self.time_limit_minutes!r}")
+        one_of(self, "wandb_mode", WANDB_MODES)
+        if any(sep and sep in self.run_name for sep in ("/", "\\", os.sep, os.altsep)) or self.run_name in (".", ".."):
+            raise FieldError("run_name", f"must be a folder name without path separators (the folder is made in "
+                                         f"output_dir), got {self.run_name!r}")
+        if self.env:
+            try:
+                env_spec(self.env)
+            except ValueError as error:
+                raise FieldError("env", str(error).removeprefix("unknown environment ")) from None
+        if self.dataset.startswith("minari:"):
+            if not self.dataset.removeprefix("minari:"):
+                raise FieldError("dataset", "'minari:' needs a dataset id after the colon, e.g. "
+                                            "'minari:mujoco/hopper/medium-v0'")
+        elif self.dataset and not (self.dataset_path and self.env):  # the name tells the environment
+            try:
+                parse_dataset_name(self.dataset)
+            except ValueError as error:
+                raise FieldError("dataset", str(error).removeprefix("unknown dataset name ")) from None
+
 
 class ConfigError(ValueError):
-    pass
+    """A config that cannot be used as written: the message names the field (dotted) and the value."""
 
 
 C = TypeVar("C", bound=TrainConfig)
-
-
-def _pop_flag(argv: list[str], flag: str) -> str:
-    for i, arg in enumerate(argv):
-        if arg == flag and i + 1 < len(argv):
-            value = argv[i + 1]
-            del argv[i : i + 2]
-            return value
-        if arg.startswith(flag + "="):
-            del argv[i]
-            return arg.split("=", 1)[1]
-    return ""
 
 
 def select_fields(raw: dict, config_class: type, sections: tuple[str, ...], source: str) -> dict:
@@ -103,14 +129,248 @@ def select_fields(raw: dict, config_class: type, sections: tuple[str, ...], sour
     return {k: v for k, v in raw.items() if k in fields and (k in sections or k not in ALGORITHM_SECTIONS)}
 
 
+# Decoding. Command-line values stay the strings the user typed (`_Typed`) and are read by the field's type; YAML
+# values arrive as YAML typed them. Nothing is coerced silently: "maybe" is not a boolean and 1.5 not an integer.
+class _Typed(str):
+    """A value as written on the command line."""
+
+
+_TRUE, _FALSE = ("true", "yes", "1"), ("false", "no", "0")
+
+
+def _where(value, source: str) -> str:
+    return "command line" if isinstance(value, _Typed) else source
+
+
+def _bad(name: str, value, expected: str, source: str) -> ConfigError:
+    shown = str(value) if isinstance(value, _Typed) else value
+    return ConfigError(f"{name}: expected {expected}, got {shown!r} ({_where(value, source)})")
+
+
+def _decode_bool(name, value, source):
+    if isinstance(value, bool):
+        return value
+    if isinstance(value, int) and value in (0, 1):
+        return bool(value)
+    if isinstance(value, str) and value.strip().lower() in _TRUE + _FALSE:
+        return value.strip().lower() in _TRUE
+    raise _bad(name, value, "true or false (or yes/no, 1/0)", source)
+
+
+def _decode_int(name, value, source):
+    if isinstance(value, bool):
+        raise _bad(name, value, "an integer", source)
+    if isinstance(value, int):
+        return value
+    if isinstance(value, float) and math.isfinite(value) and value.is_integer():
+        return int(value)  # 1.0e6 in YAML
+    if isinstance(value, str):
+        try:
+            return int(value.strip())
+        except ValueError:
+            pass
+        try:
+            number = float(value.strip())  # "1e6": PyYAML reads exponents without a dot as strings
+        except ValueError:
+            number = math.nan
+        if math.isfinite(number) and number.is_integer():
+            return int(number)
+    raise _bad(name, value, "an integer", source)
+
+
+def _decode_float(name, value, source):
+    if isinstance(value, bool):
+        raise _bad(name, value, "a number", source)
+    if isinstance(value, (int, float)):
+        return float(value)
+    if isinstance(value, str):
+        try:
+            return float(value.strip())  # "1e-3" too, which PyYAML reads as a string
+        except ValueError:
+            pass
+    raise _bad(name, value, "a number", source)
+
+
+def _decode_str(name, value, source):
+    if value is None:
+        return ""
+    if isinstance(value, _Typed):
+        return "" if str(value) in ('""', "''") else str(value)
+    if isinstance(value, str):
+        return value
+    if isinstance(value, (int, float)) and not isinstance(value, bool):
+        return str(value)  # a threshold such as E_t: 0.5
+    raise _bad(name, value, "a string (YAML reads yes/no/on/off as booleans: quote it)", source)
+
+
+def _decode_list(name, value, item_type, source):
+    if isinstance(value, _Typed):
+        try:
+            value = yaml.safe_load(str(value))
+        except yaml.YAMLError:
+            raise _bad(name, value, "a list such as '[a, b]'", source) from None
+        if value is None:
+            value = []
+        value = [_Typed(x) if isinstance(x, str) else x for x in value] if isinstance(value, list) else value
+    if value is None:
+        return []
+    if not isinstance(value, list):
+        raise _bad(name, value, "a list such as '[a, b]'", source)
+    return [_decode_value(f"{name}[{i}]", x, item_type, source) for i, x in enumerate(value)]
+
+
+def _decode_value(name, value, kind, source):
+    if dataclasses.is_dataclass(kind):
+        if value is None:
+            value = {}
+        if not isinstance(value, dict):
+            raise _bad(name, value, f"a section (a mapping of {kind.__name__}'s fields)", source)
+        return decode_dataclass(kind, value, source, prefix=f"{name}.")
+    if typing.get_origin(kind) is list:
+        return _decode_list(name, value, typing.get_args(kind)[0], source)
+    decoders = {bool: _decode_bool, int: _decode_int, float: _decode_float, str: _decode_str}
+    if kind not in decoders:
+        raise TypeError(f"{name}: fields of type {kind} are not supported by offrl.config")
+    return decoders[kind](name, value, source)
+
+
+def decode_dataclass(cls: type, raw: dict, source: str, prefix: str = ""):
+    """`cls` built from a nested mapping of raw values, every field checked against its type."""
+    hints = typing.get_type_hints(cls)
+    names = [f.name for f in dataclasses.fields(cls) if f.init]
+    unknown = sorted(set(raw) - set(names))
+    if unknown:
+        raise ConfigError(f"{source}: unknown config keys {[prefix + k for k in unknown]}; "
+                          f"{prefix.rstrip('.') or cls.__name__} has {names}")
+    values = {k: _decode_value(prefix + k, v, hints[k], source) for k, v in raw.items()}
+    try:
+        return cls(**values)
+    except ValueError as error:  # a __post_init__ check
+        raise ConfigError(str(error)) from error
+
+
+# Checks of values, run by load_config on the decoded config (`validate_config`): each config dataclass may define
+# `validate(self)`, which raises FieldError(field, message) with the field's own name; the error that reaches the
+# user names it dotted ("rebrac.policy_freq must be at least 1, got 0").
+class FieldError(ConfigError):
+    def __init__(self, field: str, message: str):
+        super().__init__(f"{field} {message}")
+        self.field, self.message = field, message
+
+
+def at_least(obj, name: str, low) -> None:
+    value = getattr(obj, name)
+    if not value >= low:
+        raise FieldError(name, f"must be at least {low}, got {value!r}")
+
+
+def in_range(obj, name: str, low, high, low_open: bool = False, high_open: bool = False) -> None:
+    """low <= value <= high, with open ends where asked: "(0, 1]" is in_range(obj, name, 0, 1, low_open=True)."""
+    value = getattr(obj, name)
+    ok = (value > low if low_open else value >= low) and (value < high if high_open else value <= high)
+    if not ok:
+        interval = f"{'(' if low_open else '['}{low:g}, {high:g}{')' if high_open else ']'}"
+        raise FieldError(name, f"must be in {interval}, got {value!r}")
+
+
+def positive_finite(obj, *names: str) -> None:
+    """Learning rates and other scales: finite and above 0."""
+    for name in names:
+        value = getattr(obj, name)
+        if not (math.isfinite(value) and value > 0):
+            raise FieldError(name, f"must be a finite number above 0, got {value!r}")
+
+
+def one_of(obj, name: str, choices) -> None:
+    value = getattr(obj, name)
+    if value not in choices:
+        raise FieldError(name, f"must be one of {', '.join(map(repr, choices))}, got {value!r}")
+
+
+def check_td_learning(p, learning_rates: tuple[str, ...], width_fields: tuple[str, ...] = ("hidden_dim",
+                                                                                            "num_layers")) -> None:
+    """The checks every actor-critic's params share: finite positive learning rates, sizes of at least 1, gamma
+    and the Polyak rate tau in (0, 1]."""
+    positive_finite(p, *learning_rates)
+    for name in (*width_fields, "batch_size"):
+        at_least(p, name, 1)
+    in_range(p, "gamma", 0, 1, low_open=True)
+    in_range(p, "tau", 0, 1, low_open=True)
+
+
+def validate_config(config, prefix: str = "") -> None:
+    """Run every `validate()` of `config` and its sections, innermost first; a FieldError comes back dotted."""
+    for f in dataclasses.fields(config):
+        value = getattr(config, f.name)
+        if dataclasses.is_dataclass(value):
+            validate_config(value, f"{prefix}{f.name}.")
+    validate = getattr(config, "validate", None)
+    if validate is not None:
+        try:
+            validate()
+        except FieldError as error:
+            raise ConfigError(f"{prefix}{error.field} {error.message}") from None
+
+
+# The command line: pyrallis builds the options (one per field, dotted for sections, help from the field's
+# comment); parsing is plain argparse with no abbreviations, and the values are decoded above.
+class _Parser(pyrallis.argparsing.ArgumentParser):
+    def __init__(self, config_class: type):
+        super().__init__(config_class=config_class, allow_abbrev=False)
+        # pyrallis's own --config_path would read a YAML file without this project's sections and checks:
+        # --config replaces it.
+        for action in [a for a in self._actions if a.dest == pyrallis.utils.CONFIG_ARG]:
+            self._remove_action(action)
+            for option in action.option_strings:
+                self._option_string_actions.pop(option, None)
+            for group in self._action_groups:
+                if action in group._group_actions:
+                    group._group_actions.remove(action)
+        config = self.add_argument("--config", metavar="FILE", default=argparse.SUPPRESS,
+                                   help="a YAML config: shared fields at the top, one section per algorithm "
+                                        "(e.g. configs/hopper_medium.yaml); options given here override it")
+        for actions in [self._actions] + [g._group_actions for g in self._action_groups if config in g._group_actions]:
+            actions.remove(config)
+            actions.insert(1 if actions is self._actions else min(1, len(actions)), config)  # after -h, --help
+        # "-1e-3" is a value, not an option (argparse's own pattern knows only "-1" and "-0.5").
+        self._negative_number_matcher = re.compile(r"^-(\d+\.?\d*|\.\d+)([eE][-+]?\d+)?$|^-(inf|nan)$")
+        for action in self._actions:
+            if action.help is not None and not action.help.strip():  # a field without a comment: its default
+                action.help = "(default: %(default)s)"
+
+    def parse_known_args(self, args=None, namespace=None):
+        if not {"-h", "--help"} & set(args or ()):
+            for action in self._actions:
+                action.default = argparse.SUPPRESS  # only what was given
+                action.type = None  # the string as typed: load_config decodes it by the field's type
+        return argparse.ArgumentParser.parse_known_args(self, args, namespace)
+
+    def error(self, message):
+        raise ConfigError(f"command line: {message} (see --help)")
+
+
+def _set_dotted(tree: dict, dotted: str, value, source: str) -> None:
+    *parents, leaf = dotted.split(".")
+    node = tree
+    for i, key in enumerate(parents):
+        node = node.setdefault(key, {})
+        if not isinstance(node, dict):
+            raise ConfigError(f"{source}: {'.'.join(parents[:i + 1])} is not a section")
+    node[leaf] = value
+
+
 def load_config(config_class: type[C], sections: str | tuple[str, ...], argv: list[str] | None = None) -> C:
     """Build `config_class` from `--config FILE` (or `--resume DIR`'s saved config) and command-line overrides,
-    reading the shared fields and the named algorithm sections."""
+    reading the shared fields and the named algorithm sections; every value is decoded by its field's type and
+    checked (`validate_config`) before anything runs. Raises ConfigError naming the field."""
     sections = (sections,) if isinstance(sections, str) else tuple(sections)
     argv = list(sys.argv[1:] if argv is None else argv)
-    argv = ['""' if arg == "" else arg for arg in argv]  # pyrallis reads a bare empty value as the string "None"
-    path = _pop_flag(argv, "--config")
-    resume = _pop_flag(argv, "--resume")
+    given = vars(_Parser(config_class).parse_args(argv))  # --help prints and exits here
+    path, resume = given.pop("config", ""), given.pop("resume", "")
+    if resume and path:
+        raise ConfigError(f"--resume {resume} continues that run with its own config ({resume}/config.yaml); "
+                          f"--config {path} cannot be combined with it (override single fields instead, e.g. "
+                          f"--num_epochs N)")
     if resume:
         path = os.path.join(resume, "config.yaml")
         if not os.path.exists(path):
@@ -119,19 +379,23 @@ def load_config(config_class: type[C], sections: str | tuple[str, ...], argv: li
     if path:
         if not os.path.exists(path):
             raise ConfigError(f"config file {path!r} not found")
-        with open(path) as f:
-            raw = yaml.safe_load(f) or {}
-    selected = select_fields(raw, config_class, sections, path or "defaults")
-    with tempfile.NamedTemporaryFile("w", suffix=".yaml", delete=False) as f:
-        yaml.safe_dump(selected, f)
-    try:
-        config = pyrallis.parse(config_class=config_class, config_path=f.name, args=argv)
-    except Exception as error:  # pyrallis raises bare Exceptions for unknown fields
-        raise ConfigError(f"{path or 'command line'}: {error}") from error
-    finally:
-        os.unlink(f.name)
+        try:
+            with open(path) as f:
+                raw = yaml.safe_load(f) or {}
+        except yaml.YAMLError as error:
+            raise ConfigError(f"{path}: not valid YAML ({' '.join(str(error).split())})") from None
+    source = path or "defaults"
+    tree = select_fields(raw, config_class, sections, source)
+    if tree.get("resume") and not resume:
+        raise ConfigError(f"{source}: resume is set in the file; continue a run with --resume DIR on the "
+                          f"command line instead")
+    tree.pop("resume", None)
+    for dotted, value in given.items():
+        _set_dotted(tree, dotted, _Typed(value), source)
+    config = decode_dataclass(config_class, tree, source)
     if resume:
         config = dataclasses.replace(config, resume=resume)
+    validate_config(config)
     return config
 
 

@@ -104,7 +104,7 @@ def test_unknown_keys_are_errors(tmp_path):
     path.write_text("dataset: hopper-medium-v2\nrebrac:\n  actor_bc: 0.1\n")
     with pytest.raises(ConfigError, match="actor_bc"):
         load_config(ReBRACConfig, "rebrac", ["--config", str(path)])
-    with pytest.raises(SystemExit):  # argparse: unrecognized arguments
+    with pytest.raises(ConfigError, match="unrecognized arguments: --rebrac.nope 1"):
         load_config(ReBRACConfig, "rebrac", ["--config", "configs/hopper_medium.yaml", "--rebrac.nope", "1"])
     with pytest.raises(ConfigError, match="not found"):
         load_config(ReBRACConfig, "rebrac", ["--config", str(tmp_path / "missing.yaml")])

@@ -32,7 +32,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from offrl.config import TrainConfig, load_config
+from offrl.config import FieldError, TrainConfig, at_least, in_range, load_config, positive_finite
 from offrl.datasets import DatasetError, load_arrays, resolve_dataset
 from offrl.envs import EnvSpec, parse_dataset_name
 from world_model.dynamics import (
@@ -90,6 +90,18 @@ class WorldModelConfig:
 
     def __post_init__(self):
         check_schedule(self.lstm_schedule, "world_model.lstm_schedule", allow_auto=True)
+
+    def validate(self) -> None:
+        for name in ("history", "lstm_layers", "lstm_hidden", "gru_hidden", "horizon", "batch_size", "max_epochs",
+                     "steps_per_epoch", "patience", "val_windows", "vae_hidden", "vae_steps", "vae_batch_size"):
+            at_least(self, name, 1)
+        for name in ("vae_latent", "weight_decay", "vae_kl_weight"):
+            at_least(self, name, 0)
+        positive_finite(self, "lr", "vae_lr", "grad_clip")
+        in_range(self, "dropout", 0, 1, high_open=True)
+        in_range(self, "val_fraction", 0, 1, low_open=True, high_open=True)
+        if not (np.isfinite(self.time_limit_minutes) and self.time_limit_minutes >= 0):
+            raise FieldError("time_limit_minutes", f"must be 0 (no limit) or more, got {self.time_limit_minutes!r}")
 
 
 @dataclass

@@ -74,17 +74,29 @@ class Thresholds(NamedTuple):
     l_p: float
 
 
+THRESHOLD_FORMS = "a finite number or a quantile 'q<p>' of real data with p in [0, 1], such as 'q0.95'"
+
+
 def parse_threshold(value) -> tuple[str, float]:
-    """("quantile", q) for "q0.95", ("absolute", x) for a number or numeric string."""
-    if isinstance(value, str) and value.startswith("q"):
-        q = float(value[1:])
+    """("quantile", q) for "q0.95", ("absolute", x) for a finite number or numeric string; anything else (q1.5,
+    banana, qbanana, nan) is a ValueError saying what a threshold may be. Configs parse theirs when they are
+    loaded (MoReBRACParams.validate), before any training."""
+    if isinstance(value, str) and value.strip().startswith("q"):
+        try:
+            q = float(value.strip()[1:])
+        except ValueError:
+            q = np.nan
         if not 0.0 <= q <= 1.0:
-            raise ValueError(f"threshold {value!r}: a quantile must be in [0, 1]")
+            what = "a quantile must be in [0, 1]" if np.isfinite(q) else f"use {THRESHOLD_FORMS}"
+            raise ValueError(f"threshold {value!r}: {what}")
         return "quantile", q
     try:
-        return "absolute", float(value)
-    except ValueError:
-        raise ValueError(f"threshold {value!r}: use a number or a quantile such as 'q0.95'") from None
+        x = float(value)
+    except (TypeError, ValueError):
+        x = np.nan
+    if not np.isfinite(x):
+        raise ValueError(f"threshold {value!r}: use {THRESHOLD_FORMS}")
+    return "absolute", x
 
 
 def calibrate(value, statistic_on_real_data) -> float:
