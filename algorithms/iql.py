@@ -44,8 +44,9 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from offrl.cli import run_main
 from offrl.config import TrainConfig, at_least, check_td_learning, in_range, load_config, positive_finite
-from offrl.datasets import Transitions
+from offrl.datasets import DatasetError, Transitions
 from offrl.networks import MLP, CriticEnsemble, Learner
 from offrl.replay import sample_uniform
 from offrl.training import Algorithm, load_training_data, train
@@ -134,7 +135,7 @@ def reward_scale(episode_returns: np.ndarray, max_episode_steps: int = MAX_EPISO
     returns = np.asarray(episode_returns, np.float64)
     spread = returns.max() - returns.min() if returns.size else 0.0
     if not np.isfinite(spread) or spread <= 0:
-        raise ValueError(f"cannot scale rewards: the dataset's {returns.size} episode returns span {spread}; "
+        raise DatasetError(f"cannot scale rewards: the dataset's {returns.size} episode returns span {spread}; "
                          "pass --iql.normalize_reward false")
     return float(max_episode_steps / spread)
 
@@ -263,4 +264,4 @@ def main(argv=None) -> dict:
 
 
 if __name__ == "__main__":
-    main()
+    run_main(main)

@@ -27,6 +27,7 @@ from functools import partial
 
 from algorithms.morebrac import MoReBRACParams, check_schedule_fits, run
 from algorithms.td3_bc import TD3BC, TD3BCParams
+from offrl.cli import run_main
 from offrl.config import TrainConfig, load_config
 from world_model.train import WorldModelConfig
 
@@ -65,4 +66,4 @@ def main(argv=None) -> dict:
 
 
 if __name__ == "__main__":
-    main()
+    run_main(main)

@@ -33,6 +33,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from algorithms.rebrac import ActorCritic, ReBRACParams, ReBRACState, check_multiple, make_epoch
+from offrl.cli import run_main
 from offrl.config import FieldError, TrainConfig, at_least, in_range, load_config, one_of
 from offrl.datasets import Transitions, load_arrays
 from offrl.replay import RingBuffer, sample_uniform
@@ -323,4 +324,4 @@ def main(argv=None) -> dict:
 
 
 if __name__ == "__main__":
-    main()
+    run_main(main)

@@ -24,6 +24,7 @@ import jax
 import jax.numpy as jnp
 import optax
 
+from offrl.cli import run_main
 from offrl.config import FieldError, TrainConfig, at_least, check_td_learning, load_config
 from offrl.datasets import Transitions
 from offrl.networks import CriticEnsemble, DeterministicActor, Learner
@@ -214,4 +215,4 @@ def main(argv=None) -> dict:
 
 
 if __name__ == "__main__":
-    main()
+    run_main(main)

@@ -67,6 +67,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from offrl.cli import run_main
 from offrl.config import FieldError, TrainConfig, at_least, check_td_learning, load_config, positive_finite
 from offrl.datasets import Transitions
 from offrl.networks import CriticEnsemble, Learner, pytorch_uniform, uniform
@@ -467,4 +468,4 @@ def main(argv=None) -> dict:
 
 
 if __name__ == "__main__":
-    main()
+    run_main(main)

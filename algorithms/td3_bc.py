@@ -32,6 +32,7 @@ import jax.numpy as jnp
 import optax
 
 from algorithms.rebrac import ActorCritic, ReBRACState, check_multiple, offline_algorithm
+from offrl.cli import run_main
 from offrl.config import TrainConfig, at_least, check_td_learning, load_config
 from offrl.datasets import Transitions
 from offrl.networks import CriticEnsemble, DeterministicActor
@@ -110,4 +111,4 @@ def main(argv=None) -> dict:
 
 
 if __name__ == "__main__":
-    main()
+    run_main(main)

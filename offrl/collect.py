@@ -17,6 +17,8 @@ from pathlib import Path
 import h5py
 import numpy as np
 
+from offrl.cli import run_main
+from offrl.config import ConfigError
 from offrl.datasets import episode_returns
 from offrl.envs import env_spec, make_env
 from offrl.policies import load_policy
@@ -56,9 +58,17 @@ def collect(env: str, policy: str, steps: int, out: str, noise: float = 0.0, wor
             seed: int = 0) -> Path:
     """Collect `steps` transitions with `workers` processes and write them to `out` (D4RL's layout)."""
     if steps < 2:
-        raise ValueError(f"--steps must be at least 2, got {steps}")
-    spec = env_spec(env)
-    load_policy(policy, spec.obs_dim, spec.action_dim)  # fail here, not inside a worker
+        raise ConfigError(f"--steps must be at least 2, got {steps}")
+    if workers < 1:
+        raise ConfigError(f"--workers must be at least 1, got {workers}")
+    try:
+        spec = env_spec(env)
+    except ValueError as error:
+        raise ConfigError(f"--env: {error}") from None
+    try:
+        load_policy(policy, spec.obs_dim, spec.action_dim)  # fail here, not inside a worker
+    except (OSError, ValueError) as error:
+        raise ConfigError(f"--policy: {error}") from None
     shares = [steps // workers + (w < steps % workers) for w in range(workers)]
     jobs = [(spec.name, policy, n, noise, seed * 1000 + w) for w, n in enumerate(shares) if n > 0]
     if len(jobs) == 1:
@@ -83,7 +93,8 @@ def collect(env: str, policy: str, steps: int, out: str, noise: float = 0.0, wor
 
 
 def main(argv=None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter,
+                                     allow_abbrev=False)
     parser.add_argument("--env", required=True, help="hopper, halfcheetah or walker2d")
     parser.add_argument("--policy", default="random", help="'random', a SAC .npz or a project actor_seed<k>.npz")
     parser.add_argument("--steps", type=int, required=True, help="number of transitions to collect")
@@ -101,4 +112,4 @@ def main(argv=None) -> None:
 
 
 if __name__ == "__main__":
-    main()
+    run_main(main)

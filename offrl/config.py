@@ -32,6 +32,7 @@ import pyrallis.wrappers.docstring
 import pyrallis.wrappers.field_wrapper
 import yaml
 
+from offrl.cli import ExpectedError
 from offrl.envs import env_spec, parse_dataset_name
 
 # pyrallis looks up each field's help text with inspect.getsource(its dataclass), which parses the whole module
@@ -110,8 +111,10 @@ class TrainConfig:
                 raise FieldError("dataset", str(error).removeprefix("unknown dataset name ")) from None
 
 
-class ConfigError(ValueError):
+class ConfigError(ExpectedError, ValueError):
     """A config that cannot be used as written: the message names the field (dotted) and the value."""
+
+    exit_code = 2
 
 
 C = TypeVar("C", bound=TrainConfig)

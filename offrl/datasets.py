@@ -16,6 +16,7 @@ from typing import NamedTuple
 import h5py
 import numpy as np
 
+from offrl.cli import ExpectedError
 from offrl.envs import EnvSpec, env_spec, parse_dataset_name
 
 REQUIRED_KEYS = ("observations", "actions", "rewards", "terminals", "timeouts")
@@ -26,7 +27,7 @@ D4RL_HELP = (
 )
 
 
-class DatasetError(ValueError):
+class DatasetError(ExpectedError, ValueError):
     """A dataset that cannot be used, with the file and the reason in the message."""
 
 
@@ -221,7 +222,11 @@ def load_arrays(dataset: str = "", dataset_path: str = "", env: str = "") -> tup
         if not file_env:
             raise DatasetError(f"{path}: cannot tell the environment; set `env` (one of hopper, halfcheetah, "
                                f"walker2d)")
-        spec = env_spec(file_env)
+        try:
+            spec = env_spec(file_env)
+        except ValueError as error:
+            raise DatasetError(f"{path}: its metadata names {error}; set `env` if the data are of one of them") \
+                from None
     validate_arrays(arrays, spec, str(path))
     returns = episode_returns(arrays) if returns is None else returns
     return arrays, spec, str(path), returns

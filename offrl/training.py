@@ -23,6 +23,7 @@ import jax
 import numpy as np
 from tqdm.auto import tqdm
 
+from offrl.cli import ExpectedError
 from offrl.config import TrainConfig, dataset_label
 from offrl.datasets import Dataset, StateNormalizer, Transitions, dataset_from_arrays, load_dataset
 from offrl.evaluation import Evaluator
@@ -44,8 +45,8 @@ class Algorithm(NamedTuple):
     warmup_epochs: int = 0
 
 
-class TrainingDiverged(RuntimeError):
-    pass
+class TrainingDiverged(ExpectedError, RuntimeError):
+    """A loss became NaN or inf: the message says where and what stays of the run."""
 
 
 def load_training_data(config: TrainConfig, loaded: tuple | None = None) -> tuple[Dataset, StateNormalizer,

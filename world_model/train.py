@@ -32,6 +32,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from offrl.cli import run_main
 from offrl.config import FieldError, TrainConfig, at_least, in_range, load_config, positive_finite
 from offrl.datasets import DatasetError, load_arrays, resolve_dataset
 from offrl.envs import EnvSpec, parse_dataset_name
@@ -137,7 +138,7 @@ def load_trajectories(pairs, env: str, loaded: tuple | None = None) -> tuple[dic
         else:
             arrays, this_spec, source, _ = load_arrays(name, path, env)
         if spec is not None and this_spec != spec:
-            raise ValueError(f"world model datasets mix environments: {spec.name} and {this_spec.name} ({source})")
+            raise DatasetError(f"world model datasets mix environments: {spec.name} and {this_spec.name} ({source})")
         spec = this_spec
         parts.append(trajectory_arrays(arrays))
         files.append(source)
@@ -442,4 +443,4 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
-    main()
+    run_main(main)
