@@ -177,6 +177,14 @@ def validate_arrays(arrays: dict[str, np.ndarray], spec: EnvSpec, source: str) -
     for key in ("rewards", "terminals", "timeouts"):
         if arrays[key].ndim != 1:
             raise DatasetError(f"{source}: '{key}' must be one-dimensional, has shape {arrays[key].shape}")
+    for key in ("terminals", "timeouts"):  # flags: NaN or 0.5 would pass as "done" to some rules and not others
+        value = arrays[key]
+        if value.dtype != bool:
+            bad = ~np.isin(value, (0, 1)) if np.issubdtype(value.dtype, np.number) else np.ones(n, bool)
+            if bad.any():
+                row = int(np.flatnonzero(bad)[0])
+                raise DatasetError(f"{source}: '{key}' must hold only 0/1 (or booleans); {int(bad.sum())} values "
+                                   f"are not (first at row {row}: {value[row]!r})")
     for key in ("observations", "actions", "rewards", "next_observations"):
         if key not in arrays:
             continue

@@ -93,6 +93,19 @@ def test_nan_and_inf_values(tmp_path, key, bad):
         load_dataset(dataset_path=write_d4rl(tmp_path / "f.hdf5", **arrays), env="hopper")
 
 
+@pytest.mark.parametrize("key,dtype,bad", [("terminals", np.float32, np.nan), ("terminals", np.float32, 0.5),
+                                           ("timeouts", np.float64, np.nan), ("timeouts", np.int64, 2)])
+def test_terminals_and_timeouts_must_be_zero_or_one(tmp_path, key, dtype, bad):
+    arrays = hopper_arrays(6)
+    arrays[key] = arrays[key].astype(dtype)
+    arrays[key][4] = bad
+    with pytest.raises(DatasetError, match=rf"f.hdf5: '{key}' must hold only 0/1 .* 1 values are not "
+                                           rf"\(first at row 4"):
+        load_dataset(dataset_path=write_d4rl(tmp_path / "f.hdf5", **arrays), env="hopper")
+    arrays[key][4] = 1  # 0/1 in any numeric type is fine
+    assert load_dataset(dataset_path=write_d4rl(tmp_path / "g.hdf5", **arrays), env="hopper").transitions.size
+
+
 def test_empty_file_and_not_hdf5(tmp_path):
     arrays = {k: v[:0] for k, v in hopper_arrays(3).items()}
     with pytest.raises(DatasetError, match="empty"):
