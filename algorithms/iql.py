@@ -36,7 +36,7 @@ Choices:
 """
 
 from dataclasses import dataclass, field
-from typing import NamedTuple
+from typing import ClassVar, NamedTuple
 
 import flax.linen as nn
 import jax
@@ -82,6 +82,7 @@ class IQLParams:
 
 @dataclass
 class IQLConfig(TrainConfig):
+    algorithm: ClassVar[str] = "iql"  # what its run folders hold (run.json)
     normalize_states: bool = True  # CORL's IQL normalises states (normalize: true in every Gym config)
     iql: IQLParams = field(default_factory=IQLParams)
 

@@ -24,6 +24,7 @@ methods differ only in the parts listed above. Every field is in `MOREParams` an
 import dataclasses
 from dataclasses import dataclass, field
 from functools import partial
+from typing import ClassVar
 
 from algorithms.morebrac import MoReBRACParams, check_schedule_fits, run
 from algorithms.td3_bc import TD3BC, TD3BCParams
@@ -45,6 +46,7 @@ class MOREParams(MoReBRACParams):
 
 @dataclass
 class MOREConfig(TrainConfig):
+    algorithm: ClassVar[str] = "more"  # what its run folders hold (run.json)
     normalize_states: bool = True  # TD3+BC's actor-critic, so TD3+BC's normalised states (not MoReBRAC's raw ones)
     td3_bc: TD3BCParams = field(default_factory=TD3BCParams)
     more: MOREParams = field(default_factory=MOREParams)

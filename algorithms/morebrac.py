@@ -26,7 +26,7 @@ synthetic rows together).
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from functools import partial
-from typing import NamedTuple
+from typing import ClassVar, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -102,6 +102,7 @@ class MoReBRACParams:
 
 @dataclass
 class MoReBRACConfig(TrainConfig):
+    algorithm: ClassVar[str] = "morebrac"  # what its run folders hold (run.json)
     normalize_states: bool = False  # the policy sees raw states, as ReBRAC's (the world model normalises its own)
     rebrac: ReBRACParams = field(default_factory=ReBRACParams)
     morebrac: MoReBRACParams = field(default_factory=MoReBRACParams)

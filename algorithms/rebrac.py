@@ -18,7 +18,7 @@ is CORL's schedule (actor and targets on updates 0, 2, 4, ... of every epoch).
 
 
 from dataclasses import dataclass, field
-from typing import NamedTuple
+from typing import ClassVar, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -64,6 +64,7 @@ class ReBRACParams:
 
 @dataclass
 class ReBRACConfig(TrainConfig):
+    algorithm: ClassVar[str] = "rebrac"  # what its run folders hold (run.json)
     normalize_states: bool = False  # raw states, as CORL's ReBRAC (normalize_states: false in every Gym config)
     rebrac: ReBRACParams = field(default_factory=ReBRACParams)
 

@@ -59,7 +59,7 @@ Choices where the paper or the code leaves room, or where this project differs:
 """
 
 from dataclasses import dataclass, field
-from typing import Any, NamedTuple
+from typing import Any, ClassVar, NamedTuple
 
 import flax.linen as nn
 import jax
@@ -113,6 +113,7 @@ class SACRNDParams:
 
 @dataclass
 class SACRNDConfig(TrainConfig):
+    algorithm: ClassVar[str] = "sac_rnd"  # what its run folders hold (run.json)
     num_epochs: int = 3001  # rnd_pretrain_epochs RND epochs + 3000 SAC epochs
     normalize_states: bool = False  # the official actor and critics see raw states; RND normalises its inputs
     sac_rnd: SACRNDParams = field(default_factory=SACRNDParams)

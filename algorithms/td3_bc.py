@@ -26,6 +26,7 @@ CORL's two critics with two Adams are one two-critic ensemble with one Adam here
 """
 
 from dataclasses import dataclass, field
+from typing import ClassVar
 
 import jax
 import jax.numpy as jnp
@@ -62,6 +63,7 @@ class TD3BCParams:
 
 @dataclass
 class TD3BCConfig(TrainConfig):
+    algorithm: ClassVar[str] = "td3_bc"  # what its run folders hold (run.json)
     normalize_states: bool = True  # CORL's TD3+BC normalises states (normalize: true in every Gym config)
     td3_bc: TD3BCParams = field(default_factory=TD3BCParams)
 

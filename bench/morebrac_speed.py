@@ -34,7 +34,7 @@ def main() -> None:
     parser.add_argument("--rollouts", type=int, nargs="+", default=[10_000, 50_000])
     parser.add_argument("--scopes", nargs="+", default=["window", "last"], choices=["window", "last"])
     args, rest = parser.parse_known_args()
-    config = load_config(morebrac.MoReBRACConfig, ("rebrac", "morebrac", "world_model"), rest)
+    config = load_config(morebrac.MoReBRACConfig, ("rebrac", "morebrac", "world_model"), rest, starts_run=False)
     loaded = load_arrays(config.dataset, config.dataset_path, config.env)
     wm, wm_spec, _report, _ = world_model_for(config, config.world_model, loaded=loaded)
     dataset, normalizer, offline = load_training_data(config, loaded)

@@ -51,7 +51,7 @@ def main() -> None:
     parser.add_argument("--rollouts", type=int, default=20_000)
     parser.add_argument("--max_val_rows", type=int, default=50_000)
     args, rest = parser.parse_known_args()
-    config = load_config(morebrac.MoReBRACConfig, ("rebrac", "morebrac", "world_model"), rest)
+    config = load_config(morebrac.MoReBRACConfig, ("rebrac", "morebrac", "world_model"), rest, starts_run=False)
     wm_cfg, p = config.world_model, config.morebrac
     pairs = sources(config, wm_cfg)
     parts = [load_trajectories([pair], config.env) for pair in pairs]  # per file (world_model_for reads them too)

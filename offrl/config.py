@@ -15,6 +15,7 @@ are read or models trained: an error names the field dotted, its value and where
 """
 
 import argparse
+import copy
 import dataclasses
 import functools
 import math
@@ -23,7 +24,7 @@ import re
 import sys
 import typing
 from dataclasses import dataclass
-from typing import TypeVar
+from typing import ClassVar, TypeVar
 
 import pyrallis
 import pyrallis.argparsing
@@ -54,6 +55,9 @@ def _escaped_field_help(self):
 pyrallis.wrappers.field_wrapper.FieldWrapper.help = property(_escaped_field_help, _field_help.fset)
 
 WANDB_MODES = ("online", "offline", "disabled")
+# What `--resume DIR` may change: how long the run goes on and how it is run or logged, not what it trains.
+RESUME_OVERRIDES = ("num_epochs", "time_limit_minutes", "eval_every", "num_devices", "scan_unroll", "wandb_mode",
+                    "wandb_project", "world_model.cache_dir", "world_model.lstm_schedule")
 # Sections that algorithms of this project read from the shared per-dataset files.
 ALGORITHM_SECTIONS = ("rebrac", "morebrac", "world_model", "td3_bc", "iql", "sac_rnd", "more")
 
@@ -84,6 +88,8 @@ class TrainConfig:
     wandb_mode: str = "offline"  # online | offline | disabled
     wandb_project: str = "morebrac"
     resume: str = ""  # a run folder: continue it from its last checkpoint with its saved config
+
+    algorithm: ClassVar[str] = ""  # the algorithm a subclass trains, as its run folders name it
 
     def validate(self) -> None:
         for name in ("num_seeds", "num_epochs", "updates_per_epoch", "scan_unroll", "eval_every", "eval_episodes"):
@@ -362,10 +368,13 @@ def _set_dotted(tree: dict, dotted: str, value, source: str) -> None:
     node[leaf] = value
 
 
-def load_config(config_class: type[C], sections: str | tuple[str, ...], argv: list[str] | None = None) -> C:
+def load_config(config_class: type[C], sections: str | tuple[str, ...], argv: list[str] | None = None,
+                starts_run: bool = True) -> C:
     """Build `config_class` from `--config FILE` (or `--resume DIR`'s saved config) and command-line overrides,
     reading the shared fields and the named algorithm sections; every value is decoded by its field's type and
-    checked (`validate_config`) before anything runs. Raises ConfigError naming the field."""
+    checked (`validate_config`) before anything runs. Raises ConfigError naming the field. With `starts_run` (a
+    training script's config), a `run_name` whose folder holds a run already is refused here too (RunDirError), and
+    `--resume DIR` must name a run of `config_class.algorithm` and may change only RESUME_OVERRIDES."""
     sections = (sections,) if isinstance(sections, str) else tuple(sections)
     argv = list(sys.argv[1:] if argv is None else argv)
     given = vars(_Parser(config_class).parse_args(argv))  # --help prints and exits here
@@ -374,10 +383,11 @@ def load_config(config_class: type[C], sections: str | tuple[str, ...], argv: li
         raise ConfigError(f"--resume {resume} continues that run with its own config ({resume}/config.yaml); "
                           f"--config {path} cannot be combined with it (override single fields instead, e.g. "
                           f"--num_epochs N)")
+    from offrl import run_dir  # here: run_dir reads this module
+
     if resume:
+        run_dir.check_resumable(resume, config_class.algorithm if starts_run else "")
         path = os.path.join(resume, "config.yaml")
-        if not os.path.exists(path):
-            raise ConfigError(f"--resume {resume}: no config.yaml there; is it a run folder of this project?")
     raw = {}
     if path:
         if not os.path.exists(path):
@@ -393,15 +403,58 @@ def load_config(config_class: type[C], sections: str | tuple[str, ...], argv: li
         raise ConfigError(f"{source}: resume is set in the file; continue a run with --resume DIR on the "
                           f"command line instead")
     tree.pop("resume", None)
+    saved = copy.deepcopy(tree)
     for dotted, value in given.items():
         _set_dotted(tree, dotted, _Typed(value), source)
     config = decode_dataclass(config_class, tree, source)
     if resume:
+        check_resume_overrides(decode_dataclass(config_class, saved, source), config, resume)
         config = dataclasses.replace(config, resume=resume)
     validate_config(config)
+    if starts_run and config_class.algorithm and not resume and config.run_name:
+        run_dir.new_run_folder(config, config_class.algorithm)  # refused now, not after the data are read
     return config
 
 
+def flat_fields(config, prefix: str = "") -> dict:
+    flat = {}
+    for f in dataclasses.fields(config):
+        value = getattr(config, f.name)
+        if dataclasses.is_dataclass(value):
+            flat.update(flat_fields(value, f"{prefix}{f.name}."))
+        else:
+            flat[prefix + f.name] = value
+    return flat
+
+
+def check_resume_overrides(saved, asked, resume: str) -> None:
+    """`--resume` continues the run its folder holds: only RESUME_OVERRIDES may differ from its config.yaml."""
+    before, after = flat_fields(saved), flat_fields(asked)
+    changed = [k for k in after if k not in RESUME_OVERRIDES and after[k] != before.get(k)]
+    if changed:
+        shown = ", ".join(f"{k} (the run has {before.get(k)!r}, asked {after[k]!r})" for k in changed)
+        raise ConfigError(f"--resume {resume} continues that run as it was configured; it cannot change {shown}. "
+                          f"On resume only {', '.join(RESUME_OVERRIDES)} may change; start a new run (a new "
+                          f"--run_name) for other settings")
+
+
+def safe_name(text: str) -> str:
+    """`text` as one folder-name component: every run of characters other than letters, digits, '.', '_' and '-'
+    (a path separator, a colon, a space) becomes '_'."""
+    return re.sub(r"[^A-Za-z0-9._-]+", "_", text).strip("_")
+
+
+def dataset_name(dataset: str, dataset_path: str = "") -> str:
+    """The dataset's id, safe as a folder name and a table row: a D4RL name as it is, a Minari id without its
+    'minari:' and with '_' for '/' ("minari:probe/hopper-random-v0" -> "probe_hopper-random-v0"), or the stem of
+    the file (or folder) when only a path is given."""
+    if dataset:
+        return safe_name(dataset.removeprefix("minari:"))
+    if dataset_path:
+        return safe_name(os.path.basename(os.path.normpath(dataset_path)).removesuffix(".hdf5"))
+    return ""
+
+
 def dataset_label(config: TrainConfig) -> str:
-    """The dataset's name, or the file's stem when only a path is given."""
-    return config.dataset or os.path.basename(os.path.normpath(config.dataset_path)).removesuffix(".hdf5")
+    """`dataset_name` of a config: what run folders, progress bars and plots call its dataset."""
+    return dataset_name(config.dataset, config.dataset_path)

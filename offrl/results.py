@@ -26,6 +26,7 @@ from pathlib import Path
 import numpy as np
 import yaml
 
+from offrl.config import dataset_name
 from offrl.envs import DATASET_TYPES, ENV_SPECS, parse_dataset_name
 from offrl.plotting import eval_curve
 
@@ -68,10 +69,10 @@ def dataset_row(config: dict) -> tuple[str, str, str]:
     """(row name, dataset type, env) of a run's dataset. A run that read `dataset_path` is named after that file:
     its D4RL name when the file has D4RL's cache name ("hopper_medium-v2.hdf5"), else the file's stem with type
     "other", so a self-collected file never passes for the D4RL dataset its config names. A run that read
-    `dataset` alone is named by it."""
+    `dataset` alone is named by it (a Minari id as `offrl.config.dataset_name` writes it, safe as a file name)."""
     name = config.get("dataset") or ""
     path = config.get("dataset_path") or ""
-    stem = os.path.basename(os.path.normpath(path)).removesuffix(".hdf5")
+    stem = os.path.basename(os.path.normpath(path)).removesuffix(".hdf5") if path else ""
     match = _D4RL_FILE.match(stem)
     if path:
         candidates = [f"{match['env']}-{match['type'].replace('_', '-')}-{match['version']}"] if match else []
@@ -89,7 +90,7 @@ def dataset_row(config: dict) -> tuple[str, str, str]:
             env = parse_dataset_name(name)[0].name
         except ValueError:
             pass
-    return stem or name, "other", env
+    return dataset_name("" if path else name, path), "other", env  # a Minari id: probe/x-v0 -> probe_x-v0
 
 
 def row_order(row: tuple[str, str, str]) -> tuple:
@@ -115,6 +116,11 @@ class Run:
 
     @property
     def algorithm(self) -> str:
+        meta = self.path / "run.json"  # written by offrl.run_dir; older folders are read by their sections
+        if meta.is_file():
+            name = json.loads(meta.read_text()).get("algorithm")
+            if name:
+                return name
         for name in SPECIFICITY:
             if isinstance(self.config.get(name), dict):
                 return name

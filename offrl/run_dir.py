@@ -1,27 +1,45 @@
 """A run's folder: resolved config, metrics (JSONL), final scores, checkpoints, actors, and wandb.
 
-    runs/<name>/config.yaml         the resolved config; `--resume runs/<name>` reads it back
+    runs/<name>/config.yaml         the resolved config, rewritten when `--resume` changes a field (num_epochs, the
+                                    time limit): what the run now is; `--resume runs/<name>` reads it back
+    runs/<name>/run.json            what the folder holds: {"algorithm": "rebrac"}
     runs/<name>/metrics.jsonl       one line per epoch (training means) and per evaluation, per-seed lists
-    runs/<name>/checkpoint.msgpack  the training state of all seeds after the last evaluation
+    runs/<name>/checkpoint.msgpack  the training state of all seeds after the last evaluation, with a checksum
     runs/<name>/final_scores.json   per-seed and mean +/- std normalised score and return of the last evaluation,
                                     the epoch and updates reached, the configured ones, and whether the time limit
                                     stopped the run before them (`stopped_at_time_limit`)
     runs/<name>/actor_seed<k>.npz   the final actors, usable as `offrl.collect --policy`
+
+A folder is never reused by a new run: a `--run_name` whose folder holds a run is refused (`--resume` continues
+it). A checkpoint is `CHECKPOINT_MAGIC`, the sha256 of the payload, then the payload (msgpack of the state, the
+epoch and the algorithm); `read_checkpoint` checks all three and names the file in every error.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 import os
 import time
 from pathlib import Path
 
 import flax.serialization
+import flax.traverse_util
+import msgpack
 import numpy as np
 import yaml
 
+from offrl.cli import ExpectedError
 from offrl.config import dataset_label
+
+CHECKPOINT_MAGIC = b"OFFRL-CHECKPOINT-1\n"
+# The files a run writes: a folder holding any of them holds a run.
+RUN_FILES = ("config.yaml", "run.json", "metrics.jsonl", "checkpoint.msgpack", "final_scores.json")
+
+
+class RunDirError(ExpectedError):
+    """A run folder or checkpoint that cannot be used as asked; the message names it."""
 
 
 def _jsonable(value):
@@ -32,11 +50,79 @@ def _jsonable(value):
     return value
 
 
+def holds_run(folder: Path) -> bool:
+    return any((Path(folder) / name).exists() for name in RUN_FILES)
+
+
+def folder_algorithm(folder: Path) -> str:
+    """The algorithm of the run in `folder`: run.json's, or for folders written before it the most specific
+    algorithm section of config.yaml ('' when neither tells)."""
+    folder = Path(folder)
+    meta = folder / "run.json"
+    if meta.exists():
+        try:
+            return str(json.loads(meta.read_text()).get("algorithm", ""))
+        except (json.JSONDecodeError, AttributeError) as error:
+            raise RunDirError(f"{meta}: not readable as a run's meta file ({error})") from None
+    from offrl.results import SPECIFICITY  # the tables' rule for older folders
+
+    try:
+        config = yaml.safe_load((folder / "config.yaml").read_text()) or {}
+    except (OSError, yaml.YAMLError):
+        return ""
+    return next((name for name in SPECIFICITY if isinstance(config.get(name), dict)), "")
+
+
+def write_atomic(path: Path, data: bytes) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_bytes(data)
+    os.replace(tmp, path)
+
+
+def encode_checkpoint(payload: dict) -> bytes:
+    body = flax.serialization.msgpack_serialize(payload)
+    return CHECKPOINT_MAGIC + hashlib.sha256(body).hexdigest().encode() + b"\n" + body
+
+
+def read_checkpoint(path: Path) -> dict:
+    """The payload of a checkpoint file ({"state", "epoch", "algorithm"}), its checksum verified; a RunDirError
+    naming the file for anything else (truncated, changed, not a checkpoint). Files written before checksums
+    (a bare msgpack of state and epoch) load unverified, with a note."""
+    path = Path(path)
+    data = path.read_bytes()
+    if data.startswith(CHECKPOINT_MAGIC):
+        header, _, body = data[len(CHECKPOINT_MAGIC):].partition(b"\n")
+        digest = hashlib.sha256(body).hexdigest().encode()
+        if header != digest:
+            raise RunDirError(f"{path}: checksum mismatch ({len(data)} bytes): the checkpoint was truncated or "
+                              f"changed after it was written, so the run cannot resume from it; start it again "
+                              f"under a new --run_name")
+        verified = True
+    else:
+        body, verified = data, False
+    try:
+        payload = flax.serialization.msgpack_restore(body)
+    except (ValueError, TypeError, KeyError, IndexError, msgpack.exceptions.UnpackException) as error:  # garbage
+        raise RunDirError(f"{path}: not a checkpoint of this project ({len(data)} bytes that do not decode: "
+                          f"{type(error).__name__}: {error})") from None
+    if not isinstance(payload, dict) or not {"state", "epoch"} <= set(payload):
+        raise RunDirError(f"{path}: not a checkpoint of this project (no state and epoch in it)")
+    if not verified:
+        print(f"note: {path} was written before checkpoints had checksums; loaded unverified")
+    return payload
+
+
+def _shapes(state_dict) -> dict[str, tuple]:
+    flat = flax.traverse_util.flatten_dict(state_dict, sep="/") if isinstance(state_dict, dict) else {}
+    return {k: tuple(np.shape(v)) for k, v in flat.items()}
+
+
 class RunDir:
-    def __init__(self, path: Path, config, wandb_name: str = ""):
+    def __init__(self, path: Path, config, algorithm: str = "", wandb_name: str = ""):
         self.path = Path(path)
         self.path.mkdir(parents=True, exist_ok=True)
         self.config = config
+        self.algorithm = algorithm
         self._wandb = None
         if config.wandb_mode != "disabled":
             import wandb  # slow to import: only when logging to it
@@ -47,14 +133,23 @@ class RunDir:
 
     @classmethod
     def create(cls, config, algorithm: str) -> RunDir:
+        """A new run's folder (refused where a run is already: `--resume` continues that one), or the folder
+        `config.resume` names, checked to hold a run of `algorithm`. A resumed run's config.yaml is rewritten by
+        `write_config` once its checkpoint has loaded."""
         if config.resume:
-            return cls(Path(config.resume), config)
-        stamp = time.strftime("%Y%m%d-%H%M%S")
-        name = config.run_name or f"{algorithm}-{dataset_label(config)}-seed{config.seed}-{stamp}"
-        run = cls(Path(config.output_dir) / name, config)
-        with open(run.path / "config.yaml", "w") as f:
-            yaml.safe_dump(dataclasses.asdict(config), f, sort_keys=False)
+            folder = Path(config.resume)
+            check_resumable(folder, algorithm)
+            return cls(folder, config, algorithm)
+        folder = new_run_folder(config, algorithm)
+        run = cls(folder, config, algorithm)
+        run.write_config()
+        (run.path / "run.json").write_text(json.dumps({"algorithm": algorithm}) + "\n")
         return run
+
+    def write_config(self) -> None:
+        """config.yaml: the resolved config of the run as it now is (`resume` left empty: not part of the run)."""
+        fields = {**dataclasses.asdict(self.config), "resume": ""}
+        write_atomic(self.path / "config.yaml", yaml.safe_dump(fields, sort_keys=False).encode())
 
     # metrics
     def log(self, record: dict) -> None:
@@ -96,19 +191,60 @@ class RunDir:
 
     def save_checkpoint(self, state, epoch: int) -> None:
         """Write atomically, so an interrupted save leaves the previous checkpoint intact."""
-        payload = flax.serialization.msgpack_serialize(
-            {"state": flax.serialization.to_state_dict(state), "epoch": epoch})
-        tmp = self.checkpoint_path.with_suffix(".tmp")
-        tmp.write_bytes(payload)
-        os.replace(tmp, self.checkpoint_path)
+        payload = {"state": flax.serialization.to_state_dict(state), "epoch": epoch, "algorithm": self.algorithm}
+        write_atomic(self.checkpoint_path, encode_checkpoint(payload))
 
     def load_checkpoint(self, template):
-        """(state shaped like `template`, epochs completed), or (template, 0) when there is none."""
+        """(state shaped like `template`, epochs completed), or (template, 0) when there is none. A checkpoint
+        whose arrays do not fit `template` (another algorithm, another architecture) is a RunDirError that says
+        what the file holds and what this run builds."""
         if not self.checkpoint_path.exists():
             return template, 0
-        payload = flax.serialization.msgpack_restore(self.checkpoint_path.read_bytes())
+        payload = read_checkpoint(self.checkpoint_path)
+        held, wanted = _shapes(payload["state"]), _shapes(flax.serialization.to_state_dict(template))
+        if held != wanted:
+            saved = payload.get("algorithm") or folder_algorithm(self.path) or "unknown"
+            differ = sorted((k for k in set(held) | set(wanted) if held.get(k) != wanted.get(k)),
+                            key=lambda k: ("opt_state" in k, k))  # parameters first, then optimiser moments
+            shown = ", ".join(f"{k}: {held.get(k, 'absent')} there, {wanted.get(k, 'absent')} here"
+                              for k in differ[:3])
+            raise RunDirError(f"{self.checkpoint_path} holds a {saved} state that does not fit the "
+                              f"{self.algorithm or 'requested'} run asked for: {len(differ)} of its arrays differ "
+                              f"({shown}{', ...' if len(differ) > 3 else ''}); resume it with the script and "
+                              f"settings it was trained with")
         return flax.serialization.from_state_dict(template, payload["state"]), int(payload["epoch"])
 
     def close(self) -> None:
         if self._wandb is not None:
             self._wandb.finish()
+
+
+def new_run_folder(config, algorithm: str) -> Path:
+    """output_dir/run_name, refused when a run is there already; without run_name
+    <algorithm>-<dataset>-seed<seed>-<time>, made unique."""
+    root = Path(config.output_dir)
+    if config.run_name:
+        folder = root / config.run_name
+        if holds_run(folder):
+            raise RunDirError(f"{folder} already holds a run ({folder_algorithm(folder) or 'unknown algorithm'}); "
+                              f"a new run never reuses a folder: `--resume {folder}` continues that one, or choose "
+                              f"another --run_name")
+        return folder
+    stamp = time.strftime("%Y%m%d-%H%M%S")
+    base = f"{algorithm}-{dataset_label(config)}-seed{config.seed}-{stamp}"
+    folder, n = root / base, 1
+    while folder.exists():
+        n += 1
+        folder = root / f"{base}-{n}"
+    return folder
+
+
+def check_resumable(folder: Path, algorithm: str) -> None:
+    """`folder` holds a run of `algorithm`; else a RunDirError saying what it holds."""
+    folder = Path(folder)
+    if not (folder / "config.yaml").exists():
+        raise RunDirError(f"--resume {folder}: no config.yaml there; is it a run folder of this project?")
+    held = folder_algorithm(folder)
+    if algorithm and held and held != algorithm:
+        raise RunDirError(f"--resume {folder}: the folder holds a {held} run, and this script trains {algorithm}; "
+                          f"resume it with algorithms/{held}.py")

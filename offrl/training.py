@@ -29,7 +29,7 @@ from offrl.datasets import Dataset, StateNormalizer, Transitions, dataset_from_a
 from offrl.evaluation import Evaluator
 from offrl.networks import export_actor
 from offrl.plotting import plot_learning_curve
-from offrl.run_dir import RunDir
+from offrl.run_dir import RunDir, read_checkpoint
 from offrl.seeds import seed_keys, seed_placement, vmap_seeds
 
 clock = time.monotonic  # what the time limit reads; tests replace it
@@ -69,6 +69,16 @@ def check_schedule(config: TrainConfig) -> None:
         raise ValueError(f"time_limit_minutes must be 0 (no limit) or more, got {config.time_limit_minutes}")
 
 
+def kept_checkpoint(run: RunDir, config: TrainConfig) -> str:
+    """What a stopped run keeps, as it is on disk."""
+    if run.checkpoint_path.exists():
+        epoch = read_checkpoint(run.checkpoint_path)["epoch"]
+        return f"The last good checkpoint (epoch {epoch}) stays at {run.checkpoint_path}."
+    return (f"No checkpoint was written before it (the first comes with the evaluation at epoch "
+            f"{min(config.eval_every, config.num_epochs)}), so there is nothing to resume from; {run.path} keeps "
+            f"the metrics so far.")
+
+
 def train(config: TrainConfig, algorithm: Algorithm, dataset: Dataset, normalizer: StateNormalizer,
           data: Any, extra_outputs: dict | None = None) -> dict:
     """Train all seeds, evaluating and checkpointing every `eval_every` epochs; returns the final scores.
@@ -94,6 +104,7 @@ def train(config: TrainConfig, algorithm: Algorithm, dataset: Dataset, normalize
         start = 0
     state = placement.seeds(state)
     if config.resume:
+        run.write_config()  # what the run now is: `--resume DIR --num_epochs 6` runs to 6 and says so
         run.truncate_metrics(start)
         print(f"resuming {run.path} after epoch {start} of {config.num_epochs}")
     epoch_fns = {False: jax.jit(vmap_seeds(algorithm.epoch, in_axes=(0, None)), donate_argnums=0)}
@@ -103,7 +114,7 @@ def train(config: TrainConfig, algorithm: Algorithm, dataset: Dataset, normalize
         (run.path / "extra.json").write_text(json.dumps(extra_outputs, indent=2))
     evaluator = Evaluator(dataset.spec, algorithm.act, normalizer, config.num_seeds, config.eval_episodes,
                           config.eval_seed)
-    last_checkpoint, scores, epoch, stopped = start, None, start, False
+    scores, epoch, stopped = None, start, False
     bar = tqdm(range(start + 1, config.num_epochs + 1), initial=start, total=config.num_epochs,
                desc=f"{algorithm.name} {dataset_label(config)}")
     for epoch in bar:
@@ -115,9 +126,8 @@ def train(config: TrainConfig, algorithm: Algorithm, dataset: Dataset, normalize
             bad = ~np.isfinite(value)
             if bad.any():
                 seeds = (config.seed + np.flatnonzero(bad)).tolist()
-                raise TrainingDiverged(
-                    f"{key} became NaN or inf in epoch {epoch} for seeds {seeds}; stopped. The last good "
-                    f"checkpoint (epoch {last_checkpoint}) stays at {run.checkpoint_path}.")
+                raise TrainingDiverged(f"{key} became NaN or inf in epoch {epoch} for seeds {seeds}; stopped. "
+                                       + kept_checkpoint(run, config))
         updates = epoch * config.updates_per_epoch
         run.log({"epoch": epoch, "updates": updates, "updates_per_second": config.updates_per_epoch / seconds,
                  **metrics})
@@ -128,7 +138,6 @@ def train(config: TrainConfig, algorithm: Algorithm, dataset: Dataset, normalize
             scores = evaluator(placement.unpad(algorithm.policy_params(state)))
             run.log({"epoch": epoch, "updates": updates, **{f"eval/{k}": v for k, v in scores.items()}})
             run.save_checkpoint(placement.unpad(state), epoch)
-            last_checkpoint = epoch
             bar.set_postfix(score=f"{scores['normalized_score'].mean():.1f}")
         if stopped:
             bar.close()

@@ -6,12 +6,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from flax.serialization import msgpack_restore
 
 from algorithms import rebrac, td3_bc
 from algorithms.td3_bc import TD3BC, TD3BCParams
 from offrl.config import load_config
 from offrl.networks import actor_layers
+from offrl.run_dir import read_checkpoint
 from tests.test_rebrac import fixed_batch, np_mlp, tree_equal
 
 OBS, ACT, HIDDEN = 3, 2, 8
@@ -157,7 +157,7 @@ def test_main_smoke_run(tmp_path, hopper_random_file):
     assert len(losses) == 2 and set(losses[0]) >= {"critic_loss", "actor_loss", "q_mean", "bc_mse", "lambda"}
     assert all(np.isfinite(r[k]).all() for r in losses for k in ("critic_loss", "actor_loss", "lambda"))
     # 8 critic updates and 4 actor updates: the Adam step counts of the final state say so.
-    state = msgpack_restore((folder / "checkpoint.msgpack").read_bytes())["state"]
+    state = read_checkpoint(folder / "checkpoint.msgpack")["state"]
     assert state["critic"]["opt_state"]["0"]["count"].tolist() == [8]
     assert state["actor"]["opt_state"]["0"]["count"].tolist() == [4]
     assert (folder / "actor_seed0.npz").exists() and "td3_bc:" in (folder / "config.yaml").read_text()

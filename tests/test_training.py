@@ -10,6 +10,7 @@ import offrl.training
 from algorithms import rebrac
 from offrl.evaluation import Evaluator
 from offrl.policies import load_policy
+from offrl.run_dir import read_checkpoint
 
 TINY = ["--num_epochs", "4", "--updates_per_epoch", "4", "--eval_every", "2", "--eval_episodes", "2",
         "--num_seeds", "2", "--wandb_mode", "disabled", "--rebrac.hidden_dim", "16", "--rebrac.batch_size", "32"]
@@ -83,9 +84,7 @@ def test_nan_loss_stops_the_run_and_keeps_the_last_good_checkpoint(tmp_path, hop
     monkeypatch.setattr(rebrac, "make_algorithm", poisoned)
     with pytest.raises(offrl.training.TrainingDiverged, match=r"critic_loss became NaN or inf in epoch 3 .*epoch 2"):
         run(tmp_path, hopper_random_file, "nan")
-    from flax.serialization import msgpack_restore
-
-    checkpoint = msgpack_restore((tmp_path / "nan" / "checkpoint.msgpack").read_bytes())
+    checkpoint = read_checkpoint(tmp_path / "nan" / "checkpoint.msgpack")
     assert checkpoint["epoch"] == 2
 
 
@@ -144,9 +143,7 @@ def test_time_limit_stops_the_run_and_resume_continues_it(tmp_path, hopper_rando
     records = [json.loads(line) for line in (folder / "metrics.jsonl").read_text().splitlines()]
     assert [r["epoch"] for r in records if "critic_loss" in r] == [1, 2, 3]
     assert [r["epoch"] for r in records if "eval/normalized_score" in r] == [2, 3]  # epoch 3 evaluated once
-    from flax.serialization import msgpack_restore
-
-    assert msgpack_restore((folder / "checkpoint.msgpack").read_bytes())["epoch"] == 3
+    assert read_checkpoint(folder / "checkpoint.msgpack")["epoch"] == 3
     for name in ("actor_seed0.npz", "actor_seed1.npz", "learning_curve.png"):
         assert (folder / name).exists(), name
 

@@ -438,7 +438,7 @@ def world_model_for(config: TrainConfig, wm_cfg: WorldModelConfig, log=print, lo
 
 
 def main(argv=None):
-    config = load_config(StageOneConfig, ("world_model",), argv)
+    config = load_config(StageOneConfig, ("world_model",), argv, starts_run=False)
     return world_model_for(config, config.world_model)
 
 

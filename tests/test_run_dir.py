@@ -1,0 +1,141 @@
+"""Run folders you can trust: never reused, resumed as what they are, checkpoints checked, names that are names."""
+
+import json
+import shutil
+
+import jax
+import numpy as np
+import pytest
+import yaml
+
+import offrl.training
+from algorithms import rebrac, td3_bc
+from offrl.config import ConfigError, TrainConfig
+from offrl.results import dataset_row, find_runs, group_cells
+from offrl.run_dir import RunDir, RunDirError, read_checkpoint
+
+TINY = ["--num_epochs", "2", "--updates_per_epoch", "4", "--eval_every", "2", "--eval_episodes", "1",
+        "--num_seeds", "2", "--wandb_mode", "disabled", "--rebrac.hidden_dim", "16", "--rebrac.batch_size", "32"]
+
+
+@pytest.fixture(scope="module")
+def finished(tmp_path_factory, hopper_random_file):
+    """A finished 2-epoch ReBRAC run folder (copy it before changing it)."""
+    out = tmp_path_factory.mktemp("runs")
+    rebrac.main(["--dataset_path", hopper_random_file, "--output_dir", str(out), "--run_name", "done", *TINY])
+    return out / "done"
+
+
+def copy_of(folder, tmp_path, name="copy"):
+    return shutil.copytree(folder, tmp_path / name)
+
+
+def test_a_new_run_never_reuses_a_folder(finished, hopper_random_file):
+    before = {p.name: p.read_bytes() for p in finished.iterdir() if p.is_file()}
+    argv = ["--dataset_path", hopper_random_file, "--output_dir", str(finished.parent), "--run_name", "done", *TINY]
+    with pytest.raises(RunDirError, match=rf"{finished} already holds a run \(rebrac\).*`--resume {finished}` "
+                                          rf"continues that one"):
+        rebrac.main(argv)
+    assert {p.name: p.read_bytes() for p in finished.iterdir() if p.is_file()} == before  # nothing appended
+
+
+def test_resume_writes_what_the_run_now_is(finished, tmp_path):
+    folder = copy_of(finished, tmp_path)
+    summary = rebrac.main(["--resume", str(folder), "--num_epochs", "3"])
+    config = yaml.safe_load((folder / "config.yaml").read_text())
+    assert config["num_epochs"] == 3 and config["resume"] == ""
+    assert summary["updates"] == summary["configured_updates"] == 12
+    (cell,) = group_cells(find_runs([folder])).values()
+    assert cell.runs[0].updates == (12, 12)  # configured and reached agree: the table builder sees one run
+
+
+def test_resume_refuses_another_config_file_and_changed_settings(finished, tmp_path):
+    folder = copy_of(finished, tmp_path)
+    with pytest.raises(ConfigError, match=rf"--resume {folder} continues that run with its own config.*--config "
+                                          r"configs/hopper_medium.yaml cannot be combined"):
+        rebrac.main(["--resume", str(folder), "--config", "configs/hopper_medium.yaml"])
+    with pytest.raises(ConfigError, match=r"cannot change rebrac.hidden_dim \(the run has 16, asked 32\)"):
+        rebrac.main(["--resume", str(folder), "--rebrac.hidden_dim", "32"])
+    assert yaml.safe_load((folder / "config.yaml").read_text())["rebrac"]["hidden_dim"] == 16
+
+
+def corrupt(path, how):
+    data = bytearray(path.read_bytes())
+    if how == "truncated":
+        data = data[: len(data) // 2]
+    elif how == "garbage":
+        data = bytearray(np.random.default_rng(0).integers(0, 256, 500, dtype=np.uint8).tobytes())
+    else:  # one bit of the payload flipped
+        data[len(data) * 3 // 4] ^= 0x10
+    path.write_bytes(bytes(data))
+
+
+@pytest.mark.parametrize("how, message", [("truncated", "checksum mismatch"), ("bit flip", "checksum mismatch"),
+                                          ("garbage", "not a checkpoint of this project")])
+def test_a_damaged_checkpoint_is_refused_naming_the_file(finished, tmp_path, how, message):
+    folder = copy_of(finished, tmp_path)
+    corrupt(folder / "checkpoint.msgpack", how)
+    with pytest.raises(RunDirError, match=rf"{folder / 'checkpoint.msgpack'}: {message}"):
+        read_checkpoint(folder / "checkpoint.msgpack")
+    with pytest.raises(RunDirError, match=rf"{folder / 'checkpoint.msgpack'}: {message}"):
+        rebrac.main(["--resume", str(folder)])
+
+
+def test_a_checkpoint_records_its_algorithm_and_a_checksum(finished):
+    raw = (finished / "checkpoint.msgpack").read_bytes()
+    assert raw.startswith(b"OFFRL-CHECKPOINT-1\n")
+    payload = read_checkpoint(finished / "checkpoint.msgpack")
+    assert payload["epoch"] == 2 and payload["algorithm"] == "rebrac"
+    assert json.loads((finished / "run.json").read_text()) == {"algorithm": "rebrac"}
+
+
+def test_resuming_with_another_algorithm_says_what_the_folder_holds(finished, tmp_path):
+    folder = copy_of(finished, tmp_path)
+    with pytest.raises(RunDirError, match=rf"--resume {folder}: the folder holds a rebrac run, and this script "
+                                          r"trains td3_bc; resume it with algorithms/rebrac.py"):
+        td3_bc.main(["--resume", str(folder)])
+    (folder / "run.json").unlink()  # a folder written before run.json: its config's sections tell
+    with pytest.raises(RunDirError, match="the folder holds a rebrac run"):
+        td3_bc.main(["--resume", str(folder)])
+
+
+def test_a_checkpoint_of_another_architecture_says_what_it_holds(finished):
+    config = rebrac.ReBRACConfig(rebrac=rebrac.ReBRACParams(hidden_dim=8), num_seeds=2, wandb_mode="disabled")
+    algo = rebrac.make_algorithm(config, 11, 3)
+    template = jax.vmap(algo.init)(jax.random.split(jax.random.PRNGKey(0), 2))
+    with pytest.raises(RunDirError, match=r"holds a rebrac state that does not fit the rebrac run asked for: \d+ of "
+                                          r"its arrays differ \(actor/params/.*: \(2, \d+, 16\) there, \(2, \d+, 8\) "
+                                          r"here"):
+        RunDir(finished, config, "rebrac").load_checkpoint(template)
+
+
+def test_divergence_before_the_first_checkpoint_says_none_was_written(tmp_path, hopper_random_file, monkeypatch):
+    make = rebrac.make_algorithm
+
+    def poisoned(config, obs_dim, action_dim):
+        algo = make(config, obs_dim, action_dim)
+
+        def epoch(state, data):
+            state, info = algo.epoch(state, data)
+            return state, {**info, "critic_loss": info["critic_loss"] * jax.numpy.nan}
+
+        return algo._replace(epoch=epoch)
+
+    monkeypatch.setattr(rebrac, "make_algorithm", poisoned)
+    with pytest.raises(offrl.training.TrainingDiverged) as error:
+        rebrac.main(["--dataset_path", hopper_random_file, "--output_dir", str(tmp_path), "--run_name", "nan", *TINY])
+    message = str(error.value)
+    assert "critic_loss became NaN or inf in epoch 1" in message
+    assert "No checkpoint was written before it (the first comes with the evaluation at epoch 2)" in message
+    assert "stays at" not in message and not (tmp_path / "nan" / "checkpoint.msgpack").exists()
+
+
+def test_a_minari_run_is_named_after_its_dataset_id(tmp_path):
+    config = TrainConfig(dataset="minari:probe/hopper-random-v0", output_dir=str(tmp_path), wandb_mode="disabled")
+    run = RunDir.create(config, "rebrac")
+    assert run.path.parent == tmp_path and run.path.name.startswith("rebrac-probe_hopper-random-v0-seed0-")
+    run.write_final_scores({"normalized_score": np.array([1.0]), "return": np.array([10.0])}, 1, 1000)
+    assert dataset_row(yaml.safe_load((run.path / "config.yaml").read_text()))[0] == "probe_hopper-random-v0"
+    # Two default names in the same second do not share a folder.
+    assert RunDir.create(config, "rebrac").path != run.path
+    assert dataset_row({"dataset": "", "dataset_path": "/data/my file.hdf5"})[0] == "my_file"
