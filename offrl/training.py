@@ -3,7 +3,8 @@
 An algorithm gives pure per-seed functions (`init(key)`, `epoch(state, data)`); this module vmaps them over seeds
 (the dataset is an unbatched argument, shared by all seeds), jits one whole epoch, and around it does what happens
 between epochs on the host: NaN checks, logging, evaluation, checkpoints, resuming, the time limit and the final
-outputs.
+outputs. The programs run the seed axis padded to at least two seeds per device (`offrl.seeds.SeedPlacement`), so
+seed k trains to the same bits whatever num_seeds is; everything the loop keeps or shows is of the real seeds.
 
 Time limit (`time_limit_minutes`): the run stops at the end of the first epoch that ends past the limit, counted by
 `clock` from the start of `train` in this process (so compiling the first epoch counts, and a resumed run's limit
