@@ -147,6 +147,22 @@ class _Typed(str):
 _TRUE, _FALSE = ("true", "yes", "1"), ("false", "no", "0")
 
 
+class _YAMLLoader(yaml.SafeLoader):
+    """YAML with booleans true/false only (any case): PyYAML's YAML 1.1 reads on/off/y/n as booleans too, which
+    `_decode_bool` refuses; yes/no arrive as strings, which it accepts, and a string field keeps them as written."""
+
+
+_YAMLLoader.yaml_implicit_resolvers = {
+    first: [(tag, pattern) for tag, pattern in resolvers if tag != "tag:yaml.org,2002:bool"]
+    for first, resolvers in yaml.SafeLoader.yaml_implicit_resolvers.items()}
+_YAMLLoader.add_implicit_resolver("tag:yaml.org,2002:bool", re.compile(r"^(?:true|false)$", re.IGNORECASE),
+                                  list("tTfF"))
+
+
+def read_yaml(text_or_stream):
+    return yaml.load(text_or_stream, Loader=_YAMLLoader)  # a SafeLoader subclass: no arbitrary objects
+
+
 def _where(value, source: str) -> str:
     return "command line" if isinstance(value, _Typed) else source
 
@@ -215,7 +231,7 @@ def _decode_str(name, value, source):
 def _decode_list(name, value, item_type, source):
     if isinstance(value, _Typed):
         try:
-            value = yaml.safe_load(str(value))
+            value = read_yaml(str(value))
         except yaml.YAMLError:
             raise _bad(name, value, "a list such as '[a, b]'", source) from None
         if value is None:
@@ -394,7 +410,7 @@ def load_config(config_class: type[C], sections: str | tuple[str, ...], argv: li
             raise ConfigError(f"config file {path!r} not found")
         try:
             with open(path) as f:
-                raw = yaml.safe_load(f) or {}
+                raw = read_yaml(f) or {}
         except yaml.YAMLError as error:
             raise ConfigError(f"{path}: not valid YAML ({' '.join(str(error).split())})") from None
     source = path or "defaults"

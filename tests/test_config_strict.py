@@ -38,9 +38,12 @@ def test_yaml_booleans_are_strict_too(tmp_path):
     path.write_text("normalize_states: maybe\n")
     with pytest.raises(ConfigError, match=rf"normalize_states: expected true or false.*'maybe' \({path}\)"):
         load("--config", str(path))
-    path.write_text("normalize_states: true\nrebrac:\n  normalize_q: no\n")
+    path.write_text("normalize_states: on\n")  # YAML 1.1 (PyYAML) would read it as true
+    with pytest.raises(ConfigError, match=r"normalize_states: expected true or false.*got 'on'"):
+        load("--config", str(path))
+    path.write_text("normalize_states: TRUE\nrebrac:\n  normalize_q: no\nrun_name: yes\n")
     config = load("--config", str(path))
-    assert config.normalize_states is True and config.rebrac.normalize_q is False
+    assert config.normalize_states is True and config.rebrac.normalize_q is False and config.run_name == "yes"
 
 
 def test_integers_refuse_fractions_on_the_command_line_and_in_yaml(tmp_path):
