@@ -36,7 +36,7 @@ Choices:
 """
 
 from dataclasses import dataclass, field
-from typing import NamedTuple
+from typing import ClassVar, NamedTuple
 
 import flax.linen as nn
 import jax
@@ -44,8 +44,9 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from offrl.config import TrainConfig, load_config
-from offrl.datasets import Transitions
+from offrl.cli import run_main
+from offrl.config import TrainConfig, at_least, check_td_learning, in_range, load_config, positive_finite
+from offrl.datasets import DatasetError, Transitions
 from offrl.networks import MLP, CriticEnsemble, Learner
 from offrl.replay import sample_uniform
 from offrl.training import Algorithm, load_training_data, train
@@ -71,9 +72,17 @@ class IQLParams:
     iql_deterministic: bool = False  # tanh-MLP actor with advantage-weighted MSE instead of the Gaussian
     normalize_reward: bool = False  # true: rewards x 1000 / (max - min episode return of the dataset)
 
+    def validate(self) -> None:
+        check_td_learning(self, ("actor_lr", "critic_lr", "value_lr"))
+        at_least(self, "num_critics", 1)
+        in_range(self, "iql_tau", 0, 1, low_open=True, high_open=True)
+        at_least(self, "beta", 0)
+        positive_finite(self, "max_weight")
+
 
 @dataclass
 class IQLConfig(TrainConfig):
+    algorithm: ClassVar[str] = "iql"  # what its run folders hold (run.json)
     normalize_states: bool = True  # CORL's IQL normalises states (normalize: true in every Gym config)
     iql: IQLParams = field(default_factory=IQLParams)
 
@@ -127,7 +136,7 @@ def reward_scale(episode_returns: np.ndarray, max_episode_steps: int = MAX_EPISO
     returns = np.asarray(episode_returns, np.float64)
     spread = returns.max() - returns.min() if returns.size else 0.0
     if not np.isfinite(spread) or spread <= 0:
-        raise ValueError(f"cannot scale rewards: the dataset's {returns.size} episode returns span {spread}; "
+        raise DatasetError(f"cannot scale rewards: the dataset's {returns.size} episode returns span {spread}; "
                          "pass --iql.normalize_reward false")
     return float(max_episode_steps / spread)
 
@@ -256,4 +265,4 @@ def main(argv=None) -> dict:
 
 
 if __name__ == "__main__":
-    main()
+    run_main(main)

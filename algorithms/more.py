@@ -24,9 +24,11 @@ methods differ only in the parts listed above. Every field is in `MOREParams` an
 import dataclasses
 from dataclasses import dataclass, field
 from functools import partial
+from typing import ClassVar
 
-from algorithms.morebrac import MoReBRACParams, run
+from algorithms.morebrac import MoReBRACParams, check_schedule_fits, run
 from algorithms.td3_bc import TD3BC, TD3BCParams
+from offrl.cli import run_main
 from offrl.config import TrainConfig, load_config
 from world_model.train import WorldModelConfig
 
@@ -44,10 +46,15 @@ class MOREParams(MoReBRACParams):
 
 @dataclass
 class MOREConfig(TrainConfig):
+    algorithm: ClassVar[str] = "more"  # what its run folders hold (run.json)
     normalize_states: bool = True  # TD3+BC's actor-critic, so TD3+BC's normalised states (not MoReBRAC's raw ones)
     td3_bc: TD3BCParams = field(default_factory=TD3BCParams)
     more: MOREParams = field(default_factory=MOREParams)
     world_model: WorldModelConfig = field(default_factory=WorldModelConfig)
+
+    def validate(self) -> None:
+        super().validate()
+        check_schedule_fits(self, self.more, "more", self.td3_bc, "td3_bc")
 
 
 def world_model_config(config: MOREConfig) -> WorldModelConfig:
@@ -61,4 +68,4 @@ def main(argv=None) -> dict:
 
 
 if __name__ == "__main__":
-    main()
+    run_main(main)

@@ -16,6 +16,7 @@ from typing import NamedTuple
 import h5py
 import numpy as np
 
+from offrl.cli import ExpectedError
 from offrl.envs import EnvSpec, env_spec, parse_dataset_name
 
 REQUIRED_KEYS = ("observations", "actions", "rewards", "terminals", "timeouts")
@@ -26,7 +27,7 @@ D4RL_HELP = (
 )
 
 
-class DatasetError(ValueError):
+class DatasetError(ExpectedError, ValueError):
     """A dataset that cannot be used, with the file and the reason in the message."""
 
 
@@ -176,6 +177,14 @@ def validate_arrays(arrays: dict[str, np.ndarray], spec: EnvSpec, source: str) -
     for key in ("rewards", "terminals", "timeouts"):
         if arrays[key].ndim != 1:
             raise DatasetError(f"{source}: '{key}' must be one-dimensional, has shape {arrays[key].shape}")
+    for key in ("terminals", "timeouts"):  # flags: NaN or 0.5 would pass as "done" to some rules and not others
+        value = arrays[key]
+        if value.dtype != bool:
+            bad = ~np.isin(value, (0, 1)) if np.issubdtype(value.dtype, np.number) else np.ones(n, bool)
+            if bad.any():
+                row = int(np.flatnonzero(bad)[0])
+                raise DatasetError(f"{source}: '{key}' must hold only 0/1 (or booleans); {int(bad.sum())} values "
+                                   f"are not (first at row {row}: {value[row]!r})")
     for key in ("observations", "actions", "rewards", "next_observations"):
         if key not in arrays:
             continue
@@ -221,7 +230,11 @@ def load_arrays(dataset: str = "", dataset_path: str = "", env: str = "") -> tup
         if not file_env:
             raise DatasetError(f"{path}: cannot tell the environment; set `env` (one of hopper, halfcheetah, "
                                f"walker2d)")
-        spec = env_spec(file_env)
+        try:
+            spec = env_spec(file_env)
+        except ValueError as error:
+            raise DatasetError(f"{path}: its metadata names {error}; set `env` if the data are of one of them") \
+                from None
     validate_arrays(arrays, spec, str(path))
     returns = episode_returns(arrays) if returns is None else returns
     return arrays, spec, str(path), returns

@@ -32,7 +32,8 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from offrl.config import TrainConfig, load_config
+from offrl.cli import run_main
+from offrl.config import FieldError, TrainConfig, at_least, in_range, load_config, positive_finite
 from offrl.datasets import DatasetError, load_arrays, resolve_dataset
 from offrl.envs import EnvSpec, parse_dataset_name
 from world_model.dynamics import (
@@ -91,6 +92,18 @@ class WorldModelConfig:
     def __post_init__(self):
         check_schedule(self.lstm_schedule, "world_model.lstm_schedule", allow_auto=True)
 
+    def validate(self) -> None:
+        for name in ("history", "lstm_layers", "lstm_hidden", "gru_hidden", "horizon", "batch_size", "max_epochs",
+                     "steps_per_epoch", "patience", "val_windows", "vae_hidden", "vae_steps", "vae_batch_size"):
+            at_least(self, name, 1)
+        for name in ("vae_latent", "weight_decay", "vae_kl_weight"):
+            at_least(self, name, 0)
+        positive_finite(self, "lr", "vae_lr", "grad_clip")
+        in_range(self, "dropout", 0, 1, high_open=True)
+        in_range(self, "val_fraction", 0, 1, low_open=True, high_open=True)
+        if not (np.isfinite(self.time_limit_minutes) and self.time_limit_minutes >= 0):
+            raise FieldError("time_limit_minutes", f"must be 0 (no limit) or more, got {self.time_limit_minutes!r}")
+
 
 @dataclass
 class StageOneConfig(TrainConfig):
@@ -125,7 +138,7 @@ def load_trajectories(pairs, env: str, loaded: tuple | None = None) -> tuple[dic
         else:
             arrays, this_spec, source, _ = load_arrays(name, path, env)
         if spec is not None and this_spec != spec:
-            raise ValueError(f"world model datasets mix environments: {spec.name} and {this_spec.name} ({source})")
+            raise DatasetError(f"world model datasets mix environments: {spec.name} and {this_spec.name} ({source})")
         spec = this_spec
         parts.append(trajectory_arrays(arrays))
         files.append(source)
@@ -425,9 +438,9 @@ def world_model_for(config: TrainConfig, wm_cfg: WorldModelConfig, log=print, lo
 
 
 def main(argv=None):
-    config = load_config(StageOneConfig, ("world_model",), argv)
+    config = load_config(StageOneConfig, ("world_model",), argv, starts_run=False)
     return world_model_for(config, config.world_model)
 
 
 if __name__ == "__main__":
-    main()
+    run_main(main)
