@@ -2,8 +2,7 @@
 
     PYTHONPATH=. python bench/lstm_wavefront.py [--repeats 10] [--batch 256] [--horizon 5] [--candidates 1024]
 
-Both schedules compute the same function of the same parameters (see world_model/dynamics.py); only the order of
-the operations differs, so which one is faster is a property of the device. Needs only the repository's files (no
+Which schedule is faster is a property of the device (world_model/lstm.py describes the two). Needs only the repository's files (no
 git). Default sizes (10-step window, 10 LSTM layers of 128, GRU 512) with hopper's shapes on random data (speed
 does not depend on the values); both schedules get the same parameters. For each workload:
 
@@ -28,7 +27,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from world_model.dynamics import LSTM_SCHEDULES, DeltaStats, DynamicsSpec, init_dynamics, zero_hidden
+from world_model.dynamics import DeltaStats, DynamicsSpec, init_dynamics, zero_hidden
+from world_model.lstm import LSTM_SCHEDULES
 from world_model.model import WorldModel, WorldModelSpec
 from world_model.rollouts import VettingSwitches, candidate_statistics
 from world_model.sequences import gather_windows

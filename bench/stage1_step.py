@@ -28,7 +28,8 @@ import jax.numpy as jnp
 import numpy as np
 from lstm_wavefront import ACTION_DIM, OBS_DIM, compile_timed, random_trajectories, time_runs
 
-from world_model.dynamics import LSTM_SCHEDULES, DeltaStats, init_dynamics
+from world_model.dynamics import DeltaStats, init_dynamics
+from world_model.lstm import LSTM_SCHEDULES
 from world_model.model import WorldModelSpec
 from world_model.train import WorldModelConfig, dynamics_optimizer, dynamics_spec, make_dynamics_epoch
 

@@ -7,7 +7,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from world_model.dynamics import LSTM_SCHEDULES, DynamicsSpec, init_dynamics, stack_cell_params
+from world_model.dynamics import DynamicsSpec, init_dynamics
+from world_model.lstm import LSTM_SCHEDULES, stack_cell_params
 
 OBS, ACT, HIDDEN = 3, 2, 8
 schedules = pytest.mark.parametrize("schedule", LSTM_SCHEDULES)

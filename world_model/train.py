@@ -35,17 +35,8 @@ import optax
 from offrl.config import TrainConfig, load_config
 from offrl.datasets import DatasetError, load_arrays, resolve_dataset
 from offrl.envs import EnvSpec, parse_dataset_name
-from world_model.dynamics import (
-    DeltaStats,
-    DynamicsSpec,
-    check_schedule,
-    decode,
-    init_dynamics,
-    resolve_schedule,
-    shift_window,
-    stack_cell_params,
-    zero_hidden,
-)
+from world_model.dynamics import DeltaStats, DynamicsSpec, decode, init_dynamics, shift_window, zero_hidden
+from world_model.lstm import check_schedule, resolve_schedule, stack_cell_params
 from world_model.model import WorldModel, WorldModelSpec
 from world_model.sequences import Trajectories, episode_bounds, gather_windows, next_states_of
 from world_model.vae import vae_loss
@@ -60,11 +51,8 @@ class WorldModelConfig:
     lstm_layers: int = 10
     lstm_hidden: int = 128
     gru_hidden: int = 512
-    # The order of the LSTM encoder's cells, not the model: "layers" (position by position, all layers for each
-    # position in turn) or "wavefront" (diagonals of layer + position: 19 sequential steps instead of 100 at the
-    # defaults). Both compute the same function of the same parameters, so the cache key leaves it out and a cached
-    # model runs with the current value. "auto" picks per device (dynamics.resolve_schedule): "layers" on a CPU,
-    # "wavefront" on an accelerator, the faster of the two on each (docs/benchmarks.md).
+    # The order of the LSTM encoder's cells (world_model/lstm.py): "layers" (position by position) or "wavefront"
+    # (diagonals of layer + position); "auto": "layers" on a CPU, "wavefront" on an accelerator.
     lstm_schedule: str = "auto"
     refinement: bool = True  # the GRU refinement module; False gives MORE's LSTM-only simulator
     dropout: float = 0.1
