@@ -39,8 +39,8 @@ from offrl.replay import RingBuffer, sample_uniform
 from offrl.training import Algorithm, load_training_data, train
 from world_model.model import WorldModel
 from world_model.rollouts import PolicyView, VettingSwitches, calibration_statistics, synthesize
-from world_model.sequences import Trajectories
-from world_model.train import WorldModelConfig, make_trajectories, trajectory_arrays, world_model_for
+from world_model.sequences import Trajectories, make_trajectories, trajectory_arrays
+from world_model.train import WorldModelConfig, world_model_for
 from world_model.vetting import Thresholds, calibrate
 
 

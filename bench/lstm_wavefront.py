@@ -31,8 +31,8 @@ from world_model.dynamics import DeltaStats, DynamicsSpec, init_dynamics, zero_h
 from world_model.lstm import LSTM_SCHEDULES
 from world_model.model import WorldModel, WorldModelSpec
 from world_model.rollouts import VettingSwitches, candidate_statistics
-from world_model.sequences import gather_windows
-from world_model.train import dynamics_loss, make_trajectories
+from world_model.sequences import gather_windows, make_trajectories
+from world_model.train import dynamics_loss
 
 OBS_DIM, ACTION_DIM = 11, 3
 BASE, OTHER = LSTM_SCHEDULES  # "layers", "wavefront": the ratios are OTHER / BASE

@@ -25,7 +25,8 @@ from offrl.datasets import load_arrays
 from offrl.seeds import seed_keys
 from offrl.training import load_training_data
 from world_model.rollouts import PolicyView, synthesize
-from world_model.train import make_trajectories, trajectory_arrays, world_model_for
+from world_model.sequences import make_trajectories, trajectory_arrays
+from world_model.train import world_model_for
 
 
 def main() -> None:

@@ -25,14 +25,8 @@ from offrl.datasets import StateNormalizer
 from offrl.networks import actor_layers
 from offrl.policies import ProjectActor, load_policy
 from world_model.rollouts import PolicyView, synthesize
-from world_model.train import (
-    load_trajectories,
-    make_trajectories,
-    r2_per_step,
-    sources,
-    split_episodes,
-    world_model_for,
-)
+from world_model.sequences import load_trajectories, make_trajectories
+from world_model.train import r2_per_step, sources, split_episodes, world_model_for
 
 
 def mlp_act(layers, obs):

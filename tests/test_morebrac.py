@@ -22,7 +22,8 @@ from offrl.datasets import Transitions, load_dataset
 from offrl.envs import env_spec
 from offrl.replay import RingBuffer
 from world_model.rollouts import PolicyView, VettingSwitches, synthesize
-from world_model.train import WorldModelConfig, load_trajectories, make_trajectories, world_model_for
+from world_model.sequences import load_trajectories, make_trajectories
+from world_model.train import WorldModelConfig, world_model_for
 from world_model.vetting import Thresholds
 
 WM = {"history": 3, "lstm_layers": 2, "lstm_hidden": 16, "gru_hidden": 16, "horizon": 2, "batch_size": 64, "max_epochs": 1,

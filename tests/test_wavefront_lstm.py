@@ -225,7 +225,7 @@ def test_initialisers_match_optimized_lstm_cell():
 
 
 def test_models_cached_in_the_per_cell_layout_still_load(tmp_path):
-    import world_model.train as wm_train
+    from world_model import cache
     from world_model.dynamics import DeltaStats
     from world_model.model import WorldModel, WorldModelSpec
 
@@ -235,7 +235,7 @@ def test_models_cached_in_the_per_cell_layout_still_load(tmp_path):
     cells = flax_cells(2, OBS + ACT + 1, jax.random.PRNGKey(5))
     old = {"params": {**{k: v for k, v in params["params"].items() if k != "lstm"}, **cells}}
     z = jnp.zeros(OBS)
-    wm_train.save(tmp_path, WorldModel(old, vae, z, z + 1, DeltaStats(z, z + 1, jnp.zeros(()), jnp.ones(()))),
+    cache.save(tmp_path, WorldModel(old, vae, z, z + 1, DeltaStats(z, z + 1, jnp.zeros(()), jnp.ones(()))),
                   wm_spec, {})
-    wm, _, _ = wm_train.load(tmp_path)
+    wm, _, _ = cache.load(tmp_path)
     jax.tree.map(np.testing.assert_array_equal, wm.dynamics_params, stack_cell_params(old, 2))

@@ -12,10 +12,11 @@ import pytest
 import world_model.train as wm_train
 from offrl.config import TrainConfig
 from offrl.envs import env_spec
+from world_model import cache, sequences
 from world_model.dynamics import DeltaStats, DynamicsSpec, init_dynamics, zero_hidden
 from world_model.model import WorldModelSpec, predict
-from world_model.sequences import episode_bounds, gather_windows, next_states_of
-from world_model.train import WorldModelConfig, dynamics_loss, make_trajectories, multistep
+from world_model.sequences import episode_bounds, gather_windows, make_trajectories, next_states_of
+from world_model.train import WorldModelConfig, dynamics_loss, multistep
 from world_model.vae import VAE, negative_elbo, vae_loss
 from world_model.vetting import (
     calibrate,
@@ -261,7 +262,7 @@ def test_world_model_cache_reuses_and_retrains(tmp_path, hopper_random_file, mon
     assert folder3 == folder and spec3.dynamics.lstm_schedule == "wavefront"
     assert spec3 == dataclasses.replace(spec2, dynamics=dataclasses.replace(spec2.dynamics, lstm_schedule="wavefront"))
     jax.tree.map(np.testing.assert_array_equal, wm, wm3)
-    assert wm_train.load(folder, "wavefront")[1] == spec3 and wm_train.load(folder)[1] == spec2
+    assert cache.load(folder, "wavefront")[1] == spec3 and cache.load(folder)[1] == spec2
     states, actions, pad = (jax.random.normal(jax.random.PRNGKey(k), (4, 3, d)) for k, d in ((0, 11), (1, 3), (2, 1)))
     pad = (pad[..., 0] > 0).astype(jnp.float32)
     hidden = zero_hidden(spec2.dynamics, (4,))
@@ -272,10 +273,10 @@ def test_world_model_cache_reuses_and_retrains(tmp_path, hopper_random_file, mon
     changed = WorldModelConfig(**{**TINY, "dropout": 0.2}, dataset_paths=[hopper_random_file], cache_dir=str(tmp_path))
     assert wm_train.world_model_for(config, changed, log=lambda *_: None)[3] != folder
     # The same settings elsewhere (another cache folder) hash alike: the folder is not part of the key.
-    digest = wm_train.data_digest(wm_train.load_trajectories([("", hopper_random_file)], "hopper")[0])
-    before = wm_train.fingerprint(cfg, digest, "hopper")
+    digest = cache.data_digest(sequences.load_trajectories([("", hopper_random_file)], "hopper")[0])
+    before = cache.fingerprint(cfg, digest, "hopper")
     assert folder.name == f"hopper-{before}" and report["data_sha256"] == digest
-    assert before == wm_train.fingerprint(WorldModelConfig(**TINY, dataset_paths=["/else/where.hdf5"],
+    assert before == cache.fingerprint(WorldModelConfig(**TINY, dataset_paths=["/else/where.hdf5"],
                                                            cache_dir="/elsewhere"), digest, "hopper")
 
 
@@ -292,8 +293,8 @@ def test_cache_key_is_the_content_of_the_data(tmp_path, hopper_random_file, monk
     cfg = WorldModelConfig(**TINY, dataset_paths=[hopper_random_file], cache_dir=str(tmp_path / "cache"))
     config = TrainConfig(dataset_path=hopper_random_file, env="hopper")
     # A cache entry where this data's key puts it (test_world_model_cache_reuses_and_retrains trains real ones).
-    digest = wm_train.data_digest(wm_train.load_trajectories([("", hopper_random_file)], "hopper")[0])
-    folder = tmp_path / "cache" / f"hopper-{wm_train.fingerprint(cfg, digest, 'hopper')}"
+    digest = cache.data_digest(sequences.load_trajectories([("", hopper_random_file)], "hopper")[0])
+    folder = tmp_path / "cache" / f"hopper-{cache.fingerprint(cfg, digest, 'hopper')}"
     folder.mkdir(parents=True)
     (folder / "model.msgpack").write_bytes(b"")
 
@@ -301,7 +302,7 @@ def test_cache_key_is_the_content_of_the_data(tmp_path, hopper_random_file, monk
         raise AssertionError("retrained on the same data")
 
     monkeypatch.setattr(wm_train, "fit", no_training)
-    monkeypatch.setattr(wm_train, "load", lambda folder, schedule: (None, None, {}))
+    monkeypatch.setattr(cache, "load", lambda folder, schedule: (None, None, {}))
     assert wm_train.world_model_for(config, cfg, log=lambda *_: None)[3] == folder
     copy = tmp_path / "elsewhere" / "copied.hdf5"
     copy.parent.mkdir()
@@ -322,9 +323,9 @@ def test_cache_key_is_the_content_of_the_data(tmp_path, hopper_random_file, monk
     def no_reading(*args, **kwargs):
         raise AssertionError("read the run's dataset again")
 
-    monkeypatch.setattr(wm_train, "load_arrays", no_reading)
+    monkeypatch.setattr(sequences, "load_arrays", no_reading)
     assert wm_train.world_model_for(config, cfg, log=lambda *_: None, loaded=loaded)[3] == folder
-    monkeypatch.setattr(wm_train, "load_arrays", load_arrays)
+    monkeypatch.setattr(sequences, "load_arrays", load_arrays)
     # One changed reward is another training set: another key, so training starts.
     changed = tmp_path / "changed.hdf5"
     shutil.copy(hopper_random_file, changed)
@@ -334,12 +335,12 @@ def test_cache_key_is_the_content_of_the_data(tmp_path, hopper_random_file, monk
     with pytest.raises(AssertionError, match="retrained on the same data"):
         wm_train.world_model_for(TrainConfig(dataset_path=str(changed), env="hopper"),
                                  dataclasses.replace(cfg, dataset_paths=[str(changed)]), log=lambda *_: None)
-    arrays = wm_train.load_trajectories([("", str(changed))], "hopper")[0]
-    assert wm_train.data_digest(arrays) != digest
+    arrays = sequences.load_trajectories([("", str(changed))], "hopper")[0]
+    assert cache.data_digest(arrays) != digest
     arrays["rewards"][7] = original
-    assert wm_train.data_digest(arrays) == digest
+    assert cache.data_digest(arrays) == digest
     # The dtype counts too, not only the bytes' values.
-    assert wm_train.data_digest({**arrays, "terminals": arrays["terminals"].astype(np.uint8)}) != digest
+    assert cache.data_digest({**arrays, "terminals": arrays["terminals"].astype(np.uint8)}) != digest
 
 
 def test_auto_schedule_is_layers_on_cpu_and_wavefront_on_accelerators(monkeypatch):
@@ -356,8 +357,8 @@ def test_lstm_schedule_is_not_in_the_fingerprint_and_is_checked(hopper_random_fi
     files = [hopper_random_file]
     layers, wavefront = (WorldModelConfig(**TINY, dataset_paths=files, lstm_schedule=s) for s in ("layers",
                                                                                                    "wavefront"))
-    assert wm_train.fingerprint(layers, "data", "hopper") == wm_train.fingerprint(wavefront, "data", "hopper")
-    assert wm_train.fingerprint(layers, "data", "hopper") != wm_train.fingerprint(
+    assert cache.fingerprint(layers, "data", "hopper") == cache.fingerprint(wavefront, "data", "hopper")
+    assert cache.fingerprint(layers, "data", "hopper") != cache.fingerprint(
         dataclasses.replace(layers, lstm_layers=3), "data", "hopper")
     with pytest.raises(ValueError, match=r"world_model.lstm_schedule must be one of 'auto', 'layers', 'wavefront', "
                                          r"got 'diag'"):

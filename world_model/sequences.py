@@ -1,19 +1,26 @@
-"""Trajectory windows for the world model: n past steps of history and the next `horizon` real steps.
+"""The world model's data: datasets' flat arrays as trajectories, and windows over them (n past steps of history
+and the next `horizon` real steps), for stage 1's training and stage 2's rollout starts alike.
 
-The flat D4RL arrays are split into episodes at terminals, time-outs and the end of the arrays. Row t of an
-episode gets the history window t - n + 1 .. t. Windows at the start of an episode are padded: positions before
-the episode's first step repeat its first state with a zero action and carry a padding flag of 1, so the model can
-tell padding from a real standing-still history. Training targets for steps t .. t + horizon - 1 are masked where
-they run past the episode's last step. Rollouts gather windows the same way (`gather_windows`).
+`load_trajectories` reads and merges the files a world model trains on, `trajectory_arrays` is one file's arrays
+in that form, and `make_trajectories` puts them on the device in a state normalisation. The flat arrays are split
+into episodes at terminals, time-outs and the end of every file. Row t of an episode gets the history window
+t - n + 1 .. t. Windows at the start of an episode are padded: positions before the episode's first step repeat
+its first state with a zero action and carry a padding flag of 1, so the model can tell padding from a real
+standing-still history. Training targets for steps t .. t + horizon - 1 are masked where they run past the
+episode's last step. Rollouts gather windows the same way (`gather_windows`).
 """
 
 from __future__ import annotations
 
+import os
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+
+from offrl.datasets import load_arrays, resolve_dataset
+from offrl.envs import EnvSpec
 
 
 class Trajectories(NamedTuple):
@@ -48,6 +55,43 @@ def next_states_of(arrays: dict) -> tuple[np.ndarray, np.ndarray]:
     _, last = episode_bounds(arrays["terminals"], arrays["timeouts"])
     shifted = np.concatenate([obs[1:], obs[-1:]])
     return shifted, (np.arange(len(obs)) < last).astype(np.float32)
+
+
+def trajectory_arrays(arrays: dict) -> dict:
+    """One file's flat arrays as `make_trajectories` reads them (its last row ends an episode); `arrays` is left
+    as it was."""
+    next_obs, has_next = next_states_of(arrays)
+    part = {k: arrays[k] for k in ("observations", "actions", "rewards", "terminals", "timeouts")}
+    part["timeouts"] = part["timeouts"].copy()
+    part["timeouts"][-1] = True  # the end of a file is the end of an episode
+    return {**part, "next_observations": next_obs, "has_next": has_next}
+
+
+def load_trajectories(pairs, env: str, loaded: tuple | None = None) -> tuple[dict, EnvSpec, list[str]]:
+    """The flat arrays of several datasets, concatenated (each file's last row ends an episode). `loaded` is
+    `load_arrays`' result for a file the caller has read already: a pair that resolves to that file reuses it."""
+    parts, spec, files = [], None, []
+    for name, path in pairs:
+        if loaded and os.path.realpath(resolve_dataset(name, path, env)[0]) == os.path.realpath(loaded[2]):
+            arrays, this_spec, source, _ = loaded
+        else:
+            arrays, this_spec, source, _ = load_arrays(name, path, env)
+        if spec is not None and this_spec != spec:
+            raise ValueError(f"world model datasets mix environments: {spec.name} and {this_spec.name} ({source})")
+        spec = this_spec
+        parts.append(trajectory_arrays(arrays))
+        files.append(source)
+    merged = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+    return merged, spec, files
+
+
+def make_trajectories(arrays: dict, mean: np.ndarray, std: np.ndarray) -> Trajectories:
+    """`trajectory_arrays`-form arrays on the device as float32 Trajectories, states normalised by (mean, std)."""
+    start, end = episode_bounds(arrays["terminals"], arrays["timeouts"])
+    f32 = lambda x: jnp.asarray(x, jnp.float32)
+    return Trajectories(f32((arrays["observations"] - mean) / std), f32(arrays["actions"]),
+                        f32((arrays["next_observations"] - mean) / std), f32(arrays["rewards"]),
+                        f32(arrays["terminals"]), jnp.asarray(start), jnp.asarray(end), f32(arrays["has_next"]))
 
 
 def window_indices(t: jax.Array, episode_start: jax.Array, history: int) -> tuple[jax.Array, jax.Array]:

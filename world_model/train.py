@@ -3,12 +3,9 @@
     python -m world_model.train --config configs/hopper_medium.yaml [--world_model.max_epochs 20]
 
 The simulator learns from every dataset the config's `world_model` section lists (hopper random, medium and
-expert by default), so one model serves all runs on that environment: it is cached under `cache_dir` by a hash of
-its settings (all but `cache_dir` and `lstm_schedule`, which do not change the model, and the dataset names and
-paths, which only say where the data are) and of the content of the data it trains on (a sha256 over the merged
-arrays' names, dtypes, shapes and bytes, `data_digest`), and retrained only when those change: the same data read
-from another path or on another machine hit the cache, a rewritten file with the same arrays too, one changed value
-does not. The data are read once, before the lookup, and a miss trains on the arrays that were hashed.
+expert by default), so one model serves all runs on that environment. `world_model_for` reads the data once,
+looks the model up in the cache (world_model/cache.py: keyed by the settings and the content of the data), and
+on a miss trains on the arrays that were hashed and saves the result.
 
 Training: sliding windows of `history` steps; `horizon`-step autoregressive rollouts along the real actions (the
 model's own predictions fed back into the window, the GRU state carried, the loss summed over the steps, steps
@@ -18,27 +15,22 @@ schedule and gradient clipping; validation on held-out episodes after every epoc
 and the validation R^2 of next states and rewards for every horizon step.
 """
 
-import dataclasses
-import hashlib
-import json
-import os
 import time
 from dataclasses import dataclass, field
-from pathlib import Path
 
-import flax.serialization
 import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
 
 from offrl.config import TrainConfig, load_config
-from offrl.datasets import DatasetError, load_arrays, resolve_dataset
+from offrl.datasets import DatasetError
 from offrl.envs import EnvSpec, parse_dataset_name
+from world_model.cache import data_digest, lookup, save
 from world_model.dynamics import DeltaStats, DynamicsSpec, decode, init_dynamics, shift_window, zero_hidden
-from world_model.lstm import check_schedule, resolve_schedule, stack_cell_params
+from world_model.lstm import check_schedule, resolve_schedule
 from world_model.model import WorldModel, WorldModelSpec
-from world_model.sequences import Trajectories, episode_bounds, gather_windows, next_states_of
+from world_model.sequences import Trajectories, gather_windows, load_trajectories, make_trajectories
 from world_model.vae import vae_loss
 
 
@@ -93,58 +85,6 @@ def sources(config: TrainConfig, wm: WorldModelConfig) -> list[tuple[str, str]]:
     return pairs or [(config.dataset, config.dataset_path)]
 
 
-def trajectory_arrays(arrays: dict) -> dict:
-    """One file's flat arrays as `make_trajectories` reads them (its last row ends an episode); `arrays` is left
-    as it was."""
-    next_obs, has_next = next_states_of(arrays)
-    part = {k: arrays[k] for k in ("observations", "actions", "rewards", "terminals", "timeouts")}
-    part["timeouts"] = part["timeouts"].copy()
-    part["timeouts"][-1] = True  # the end of a file is the end of an episode
-    return {**part, "next_observations": next_obs, "has_next": has_next}
-
-
-def load_trajectories(pairs, env: str, loaded: tuple | None = None) -> tuple[dict, EnvSpec, list[str]]:
-    """The flat arrays of several datasets, concatenated (each file's last row ends an episode). `loaded` is
-    `load_arrays`' result for a file the caller has read already: a pair that resolves to that file reuses it."""
-    parts, spec, files = [], None, []
-    for name, path in pairs:
-        if loaded and os.path.realpath(resolve_dataset(name, path, env)[0]) == os.path.realpath(loaded[2]):
-            arrays, this_spec, source, _ = loaded
-        else:
-            arrays, this_spec, source, _ = load_arrays(name, path, env)
-        if spec is not None and this_spec != spec:
-            raise ValueError(f"world model datasets mix environments: {spec.name} and {this_spec.name} ({source})")
-        spec = this_spec
-        parts.append(trajectory_arrays(arrays))
-        files.append(source)
-    merged = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
-    return merged, spec, files
-
-
-# Settings that do not change the trained model: where it is cached, and the order of the LSTM's operations.
-NOT_FINGERPRINTED = ("cache_dir", "lstm_schedule")
-# Where the training data are found: the key holds the data's content instead (`data_digest`).
-DATA_LOCATIONS = ("datasets", "dataset_paths")
-
-
-def data_digest(arrays: dict) -> str:
-    """sha256 of the arrays a model trains on: every array's name, dtype, shape and bytes, in name order."""
-    digest = hashlib.sha256()
-    for key in sorted(arrays):
-        value = np.ascontiguousarray(arrays[key])
-        digest.update(json.dumps([key, value.dtype.str, list(value.shape)]).encode())
-        digest.update(value.data)
-    return digest.hexdigest()
-
-
-def fingerprint(wm: WorldModelConfig, digest: str, env: str) -> str:
-    """What a cached model depends on: its settings (not those in NOT_FINGERPRINTED or DATA_LOCATIONS), its
-    environment and the content of its training data (`data_digest` of the merged arrays)."""
-    settings = {k: v for k, v in dataclasses.asdict(wm).items() if k not in NOT_FINGERPRINTED + DATA_LOCATIONS}
-    blob = json.dumps({"env": env, "settings": settings, "data": digest}, sort_keys=True)
-    return hashlib.sha256(blob.encode()).hexdigest()[:16]
-
-
 def split_episodes(start: np.ndarray, val_fraction: float, seed: int) -> np.ndarray:
     """A boolean per row: True where the row's episode is held out for validation."""
     episodes = np.unique(start)
@@ -152,14 +92,6 @@ def split_episodes(start: np.ndarray, val_fraction: float, seed: int) -> np.ndar
     n_val = max(1, round(val_fraction * len(episodes))) if len(episodes) > 1 else 0
     val = set(rng.choice(episodes, n_val, replace=False).tolist())
     return np.isin(start, list(val))
-
-
-def make_trajectories(arrays: dict, mean: np.ndarray, std: np.ndarray) -> Trajectories:
-    start, end = episode_bounds(arrays["terminals"], arrays["timeouts"])
-    f32 = lambda x: jnp.asarray(x, jnp.float32)
-    return Trajectories(f32((arrays["observations"] - mean) / std), f32(arrays["actions"]),
-                        f32((arrays["next_observations"] - mean) / std), f32(arrays["rewards"]),
-                        f32(arrays["terminals"]), jnp.asarray(start), jnp.asarray(end), f32(arrays["has_next"]))
 
 
 def target_stats(traj: Trajectories, rows: np.ndarray) -> DeltaStats:
@@ -348,42 +280,11 @@ def fit(cfg: WorldModelConfig, arrays: dict, env: EnvSpec, log=print) -> tuple[W
     report = {"env": env.gym_id, "train_rows": len(train_rows), "val_rows": len(val_rows),
               "best_epoch": best_epoch, "epochs": history, **r2, **vae_report,
               "dynamics_seconds": dyn_seconds, "total_seconds": time.perf_counter() - tic,
-              "lstm_schedule": spec.dynamics.lstm_schedule,  # of training (the times depend on it, the model does not)
+              "lstm_schedule": spec.dynamics.lstm_schedule,  # the one training ran on: the times depend on it
               "device": jax.devices()[0].device_kind}
     log(f"  validation R^2 per horizon step: states {np.round(r2['r2_state'], 3).tolist()}, "
         f"rewards {np.round(r2['r2_reward'], 3).tolist()}")
     return wm, spec, report
-
-
-# cache
-
-def save(folder: Path, wm: WorldModel, spec: WorldModelSpec, report: dict) -> None:
-    folder.mkdir(parents=True, exist_ok=True)
-    (folder / "report.json").write_text(json.dumps(report, indent=2))
-    raw = dataclasses.asdict(spec)
-    raw["dynamics"].pop("lstm_schedule")  # not part of the model: `load` takes the current config's
-    (folder / "spec.json").write_text(json.dumps(raw))
-    tmp = folder / "model.msgpack.tmp"
-    tmp.write_bytes(flax.serialization.msgpack_serialize(flax.serialization.to_state_dict(wm)))
-    os.replace(tmp, folder / "model.msgpack")
-
-
-def load(folder: Path, lstm_schedule: str = "layers") -> tuple[WorldModel, WorldModelSpec, dict]:
-    """The cached model in `folder`, its spec set to run the LSTM on `lstm_schedule` (the cache does not store
-    one: any schedule computes the same model)."""
-    raw = json.loads((folder / "spec.json").read_text())
-    dynamics = {k: v for k, v in raw.pop("dynamics").items() if k != "lstm_schedule"}
-    spec = WorldModelSpec(DynamicsSpec(**dynamics, lstm_schedule=lstm_schedule), **raw)
-    _, dyn = init_dynamics(spec.dynamics, jax.random.PRNGKey(0))
-    vae = spec.vae_net.init(jax.random.PRNGKey(0), jnp.zeros((1, spec.vae_net.input_dim)))
-    d = spec.dynamics
-    template = WorldModel(dyn, vae, jnp.zeros(d.obs_dim), jnp.zeros(d.obs_dim),
-                          DeltaStats(jnp.zeros(d.obs_dim), jnp.zeros(d.obs_dim), jnp.zeros(()), jnp.zeros(())))
-    state = flax.serialization.msgpack_restore((folder / "model.msgpack").read_bytes())
-    # A model cached in the per-cell layout (one OptimizedLSTMCell per layer) loads too: the same numbers.
-    state["dynamics_params"] = stack_cell_params(state["dynamics_params"], d.lstm_layers)
-    wm = flax.serialization.from_state_dict(template, state)
-    return wm, spec, json.loads((folder / "report.json").read_text())
 
 
 def world_model_for(config: TrainConfig, wm_cfg: WorldModelConfig, log=print, loaded: tuple | None = None):
@@ -399,11 +300,10 @@ def world_model_for(config: TrainConfig, wm_cfg: WorldModelConfig, log=print, lo
         raise DatasetError(f"world model training data ({pairs}): {error} To train it on other files, set "
                            f"--world_model.datasets '[]' --world_model.dataset_paths '[a.hdf5,b.hdf5]'.") from error
     digest = data_digest(arrays)
-    folder = Path(wm_cfg.cache_dir).expanduser() / f"{spec_env.name}-{fingerprint(wm_cfg, digest, spec_env.name)}"
-    if (folder / "model.msgpack").exists():
+    folder, cached = lookup(wm_cfg, digest, spec_env.name)
+    if cached is not None:
         log(f"reusing the world model in {folder}")
-        wm, spec, report = load(folder, resolve_schedule(wm_cfg.lstm_schedule))
-        return wm, spec, report, folder
+        return (*cached, folder)
     wm, spec, report = fit(wm_cfg, arrays, spec_env, log)
     report["datasets"] = files
     report["data_sha256"] = digest
