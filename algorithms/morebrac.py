@@ -34,11 +34,18 @@ import numpy as np
 
 from algorithms.rebrac import ActorCritic, ReBRACParams, ReBRACState, make_epoch
 from offrl.config import TrainConfig, load_config
-from offrl.datasets import Transitions, load_arrays
+from offrl.datasets import StateNormalizer, Transitions, load_arrays
+from offrl.envs import EnvSpec
 from offrl.replay import RingBuffer, sample_uniform
 from offrl.training import Algorithm, load_training_data, train
-from world_model.model import WorldModel
-from world_model.rollouts import PolicyView, VettingSwitches, calibration_statistics, synthesize
+from world_model.rollouts import (
+    PolicyView,
+    RolloutSettings,
+    Simulator,
+    VettingSwitches,
+    calibration_statistics,
+    synthesize,
+)
 from world_model.sequences import Trajectories, make_trajectories, trajectory_arrays
 from world_model.train import WorldModelConfig, world_model_for
 from world_model.vetting import Thresholds, calibrate
@@ -90,7 +97,7 @@ class MoReBRACData(NamedTuple):
 
     offline: Transitions  # in the policy's state normalisation (none by default), as ReBRAC's
     trajectories: Trajectories  # the same dataset in the world model's normalisation, for rollout starts
-    world_model: WorldModel
+    simulator: Simulator  # the frozen world model, and the dataset's environment
 
 
 class MoReBRACState(NamedTuple):
@@ -152,16 +159,24 @@ def vetting_switches(p: MoReBRACParams, every_check: bool = False) -> VettingSwi
                            p.mc_passes, p.K_pen, p.sensitivity_statistic, p.sensitivity_scope)
 
 
-def make_morebrac(config: MoReBRACConfig, obs_dim: int, action_dim: int, wm_spec, env, thresholds: Thresholds,
-                  policy_mean, policy_std, *, ac: ActorCritic | None = None, p: MoReBRACParams | None = None,
+def rollout_settings(p: MoReBRACParams, thresholds: Thresholds) -> RolloutSettings:
+    """A synthesis round's rollouts and vetting: `p`'s counts, noise and checks with the calibrated thresholds."""
+    return RolloutSettings(p.rollouts, p.rollout_length, p.exploration_noise, thresholds, vetting_switches(p))
+
+
+def make_morebrac(config: MoReBRACConfig, env: EnvSpec, thresholds: Thresholds, normalizer: StateNormalizer, *,
+                  ac: ActorCritic | None = None, p: MoReBRACParams | None = None,
                   name: str = "morebrac") -> Algorithm:
-    """MoReBRAC's algorithm; `ac` (any ActorCritic, e.g. TD3+BC's) and `p` replace ReBRAC's and the `morebrac`
-    section, which is how MORE (algorithms/more.py) reuses this loop."""
+    """MoReBRAC's algorithm for a dataset of `env`, whose states the policy sees normalised by `normalizer`, with
+    the vetting thresholds calibrated on it; its epochs read a `MoReBRACData`. `ac` (any ActorCritic, e.g.
+    TD3+BC's) and `p` replace ReBRAC's and the `morebrac` section, which is how MORE (algorithms/more.py) reuses
+    this loop."""
     p = p or config.morebrac
+    obs_dim, action_dim = env.obs_dim, env.action_dim
     ac = ac or ActorCritic.create(config.rebrac, action_dim)
     r = ac.p
-    switches = vetting_switches(p)
-    policy = PolicyView(ac.actor.apply, jnp.asarray(policy_mean), jnp.asarray(policy_std))
+    settings = rollout_settings(p, thresholds)
+    policy = PolicyView(ac.actor.apply, jnp.asarray(normalizer.mean), jnp.asarray(normalizer.std))
     if config.updates_per_epoch % p.synth_every:
         raise ValueError(f"updates_per_epoch ({config.updates_per_epoch}) must be a multiple of "
                          f"{name}.synth_every ({p.synth_every})")
@@ -182,8 +197,7 @@ def make_morebrac(config: MoReBRACConfig, obs_dim: int, action_dim: int, wm_spec
         return state._replace(agent=agent), info
 
     def synthesis_round(state: MoReBRACState, data: MoReBRACData, key):
-        batch = synthesize(wm_spec, data.world_model, env, data.trajectories, policy, state.agent.actor.params, key,
-                           thresholds, switches, p.rollouts, p.rollout_length, p.exploration_noise)
+        batch = synthesize(data.simulator, data.trajectories, policy, state.agent.actor.params, key, settings)
         synthetic = state.synthetic.add(batch.transitions, batch.valid)
         salient = state.salient
         if p.use_prb and p.hybrid_sampling:
@@ -264,10 +278,9 @@ def run(config: TrainConfig, wm_cfg: WorldModelConfig, p: MoReBRACParams, make_a
     dataset, normalizer, offline = load_training_data(config, loaded)
     traj = make_trajectories(trajectory_arrays(loaded[0]), np.asarray(wm.state_mean), np.asarray(wm.state_std))
     thresholds, summary = calibrate_thresholds(p, wm_spec, wm, traj, config.seed)
-    algorithm = make_morebrac(config, dataset.spec.obs_dim, dataset.spec.action_dim, wm_spec, dataset.spec,
-                              thresholds, normalizer.mean, normalizer.std, ac=make_ac(dataset.spec.action_dim), p=p,
+    algorithm = make_morebrac(config, dataset.spec, thresholds, normalizer, ac=make_ac(dataset.spec.action_dim), p=p,
                               name=name)
-    data = MoReBRACData(offline, traj, wm)
+    data = MoReBRACData(offline, traj, Simulator(wm_spec, dataset.spec, wm))
     extra = {"world_model": {"folder": str(folder), "r2_state": report["r2_state"],
                              "r2_reward": report["r2_reward"]}, "thresholds": summary}
     return train(config, algorithm, dataset, normalizer, data, extra_outputs=extra)

@@ -24,7 +24,7 @@ from offrl.config import load_config
 from offrl.datasets import load_arrays
 from offrl.seeds import seed_keys
 from offrl.training import load_training_data
-from world_model.rollouts import PolicyView, synthesize
+from world_model.rollouts import PolicyView, Simulator, synthesize
 from world_model.sequences import make_trajectories, trajectory_arrays
 from world_model.train import world_model_for
 
@@ -50,10 +50,10 @@ def main() -> None:
     base = rebrac.make_algorithm(rebrac.ReBRACConfig(**{k: getattr(config, k) for k in (
         "seed", "num_seeds", "updates_per_epoch", "scan_unroll")}, rebrac=config.rebrac), spec.obs_dim,
         spec.action_dim)
-    mb = morebrac.make_morebrac(config, spec.obs_dim, spec.action_dim, wm_spec, spec, thresholds, normalizer.mean,
-                                normalizer.std)
+    mb = morebrac.make_morebrac(config, spec, thresholds, normalizer)
+    sim = Simulator(wm_spec, spec, wm)
     t_rebrac = time_epochs(base.init, base.epoch, seed_keys(config), offline, args.epochs)
-    t_morebrac = time_epochs(mb.init, mb.epoch, seed_keys(config), morebrac.MoReBRACData(offline, traj, wm),
+    t_morebrac = time_epochs(mb.init, mb.epoch, seed_keys(config), morebrac.MoReBRACData(offline, traj, sim),
                             args.epochs)
     print("| algorithm | seconds per epoch | updates/s (each seed) | vs ReBRAC |\n|---|---|---|---|")
     for name, t in (("ReBRAC", t_rebrac), ("MoReBRAC", t_morebrac)):
@@ -68,15 +68,15 @@ def main() -> None:
     for scope in args.scopes:
         switches = dataclasses.replace(morebrac.vetting_switches(p), sensitivity_scope=scope)
         for b in args.rollouts:
+            settings = dataclasses.replace(morebrac.rollout_settings(p, thresholds), num_rollouts=b, switches=switches)
             # the world model, data and actor as arguments, as in training (closed over, they would be constants)
-            rollout = jax.jit(lambda wm, traj, params, key, b=b, switches=switches: synthesize(
-                wm_spec, wm, spec, traj, policy, params, key, thresholds, switches, b, p.rollout_length,
-                p.exploration_noise).stats)
-            jax.block_until_ready(rollout(wm, traj, params, jax.random.PRNGKey(0)))
+            rollout = jax.jit(lambda sim, traj, params, key, settings=settings: synthesize(
+                sim, traj, policy, params, key, settings).stats)
+            jax.block_until_ready(rollout(sim, traj, params, jax.random.PRNGKey(0)))
             tic = time.perf_counter()
             rounds = 5
             for k in range(rounds):
-                stats = rollout(wm, traj, params, jax.random.PRNGKey(k + 1))
+                stats = rollout(sim, traj, params, jax.random.PRNGKey(k + 1))
             jax.block_until_ready(stats)
             seconds = (time.perf_counter() - tic) / rounds
             vetted = int(stats["candidates"])

@@ -24,7 +24,7 @@ from offrl.config import load_config
 from offrl.datasets import StateNormalizer
 from offrl.networks import actor_layers
 from offrl.policies import ProjectActor, load_policy
-from world_model.rollouts import PolicyView, synthesize
+from world_model.rollouts import PolicyView, RolloutSettings, Simulator, synthesize
 from world_model.sequences import load_trajectories, make_trajectories
 from world_model.train import r2_per_step, sources, split_episodes, world_model_for
 
@@ -83,10 +83,11 @@ def main() -> None:
             layers, mean, std = actor_layers(params), norm.mean, norm.std
         layers = [(jnp.asarray(kernel), jnp.asarray(bias)) for kernel, bias in layers]
         policy = PolicyView(mlp_act, jnp.asarray(mean), jnp.asarray(std))
-        rollout = jax.jit(lambda wm, traj, layers, key, policy=policy, thresholds=thresholds: synthesize(
-            wm_spec, wm, env, traj, policy, layers, key, thresholds, switches, args.rollouts, p.rollout_length,
-            p.exploration_noise).stats)  # arrays as arguments: closed over, jit would embed them as constants
-        stats = rollout(wm, traj, layers, jax.random.PRNGKey(config.seed))
+        settings = RolloutSettings(args.rollouts, p.rollout_length, p.exploration_noise, thresholds, switches)
+        # arrays as arguments: closed over, jit would embed them as constants
+        rollout = jax.jit(lambda sim, traj, layers, key, policy=policy, settings=settings: synthesize(
+            sim, traj, policy, layers, key, settings).stats)
+        stats = rollout(Simulator(wm_spec, env, wm), traj, layers, jax.random.PRNGKey(config.seed))
         stats = {k: float(v) for k, v in jax.device_get(stats).items()}
         n = max(stats["candidates"], 1.0)
         rows.append((file, len(val), r2, summary, {k: stats[k] / n for k in (

@@ -18,10 +18,10 @@ from algorithms.morebrac import (
 )
 from algorithms.rebrac import ActorCritic, ReBRACParams
 from offrl.config import TrainConfig
-from offrl.datasets import Transitions, load_dataset
+from offrl.datasets import StateNormalizer, Transitions, load_dataset
 from offrl.envs import env_spec
 from offrl.replay import RingBuffer
-from world_model.rollouts import PolicyView, VettingSwitches, synthesize
+from world_model.rollouts import PolicyView, RolloutSettings, Simulator, VettingSwitches, synthesize
 from world_model.sequences import load_trajectories, make_trajectories
 from world_model.train import WorldModelConfig, world_model_for
 from world_model.vetting import Thresholds
@@ -102,8 +102,8 @@ def run_synthesis(world, switches, thresholds, key=0):
     """Synthesis with these switches, compiled once per switch setting (thresholds are traced arguments)."""
     _, wm, spec, traj, policy, params = world
     if switches not in _SYNTHESIS:
-        _SYNTHESIS[switches] = jax.jit(lambda k, th: synthesize(spec, wm, env_spec("hopper"), traj, policy, params,
-                                                                 k, th, switches, 64, 3, 0.1))
+        _SYNTHESIS[switches] = jax.jit(lambda k, th: synthesize(Simulator(spec, env_spec("hopper"), wm), traj, policy,
+                                                                 params, k, RolloutSettings(64, 3, 0.1, th, switches)))
     thresholds = Thresholds(*(jnp.float32(x) for x in thresholds))
     return jax.device_get(_SYNTHESIS[switches](jax.random.PRNGKey(key), thresholds))
 
@@ -262,12 +262,11 @@ def test_ablation_configs_reach_the_algorithm(world, hopper_random_file):
                                   ["--dataset_path", hopper_random_file, *TINY_RUN, "--morebrac.hybrid_sampling",
                                    "false", "--morebrac.use_vae", "false"])
     thresholds = Thresholds(1.0, 2.0, 1.0, 1.0, 1.0)
-    algo = morebrac.make_morebrac(config, 11, 3, world[2], env_spec("hopper"), thresholds, np.zeros(11),
-                                  np.ones(11))
+    algo = morebrac.make_morebrac(config, env_spec("hopper"), thresholds, StateNormalizer.identity(11))
     assert algo.warmup_epochs == 0  # no hybrid sampling: uniform from the start
     config.morebrac.hybrid_sampling = True
-    assert morebrac.make_morebrac(config, 11, 3, world[2], env_spec("hopper"), thresholds, np.zeros(11),
-                                  np.ones(11)).warmup_epochs == 1
+    assert morebrac.make_morebrac(config, env_spec("hopper"), thresholds,
+                                  StateNormalizer.identity(11)).warmup_epochs == 1
     with pytest.raises(ValueError, match="multiple of morebrac.synth_every"):
         config.morebrac.synth_every = 3
-        morebrac.make_morebrac(config, 11, 3, world[2], env_spec("hopper"), thresholds, np.zeros(11), np.ones(11))
+        morebrac.make_morebrac(config, env_spec("hopper"), thresholds, StateNormalizer.identity(11))

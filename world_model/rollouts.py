@@ -1,6 +1,7 @@
 """Stage 2: synthetic rollouts of the current policy in the frozen world model, vetted step by step.
 
-`synthesize` starts B rollouts from real dataset windows and steps them H times. At every step the policy acts
+`synthesize` starts B rollouts from real dataset windows and steps them H times in a `Simulator` (the frozen world
+model and the environment it stands for), as its `RolloutSettings` say. At every step the policy acts
 (with Gaussian exploration noise, clipped), the model predicts, and the candidate transition is vetted
 (`world_model.vetting`). A rollout stops for good when the VAE score passes E_max (truncation), when the
 predicted state is terminal by the environment's own rule (hopper, walker2d), or when a prediction is not finite.
@@ -17,6 +18,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import NamedTuple
 
+import flax.struct
 import jax
 import jax.numpy as jnp
 
@@ -58,6 +60,29 @@ class VettingSwitches:
                              f"got {self.sensitivity_statistic!r}")
         if self.sensitivity_scope not in SENSITIVITY_SCOPES:
             raise ValueError(f"sensitivity scope must be one of {SENSITIVITY_SCOPES}, got {self.sensitivity_scope!r}")
+
+
+@dataclass(frozen=True)
+class RolloutSettings:
+    """How a synthesis round rolls out and vets: hashable (a static value, closed over by jitted code) while the
+    thresholds are numbers; built inside a jitted function, its thresholds may be traced arrays."""
+
+    num_rollouts: int  # B
+    horizon: int  # H: steps per rollout
+    noise: float  # std of the Gaussian noise on the policy's actions (then clipped to [-1, 1])
+    thresholds: Thresholds
+    switches: VettingSwitches = VettingSwitches()
+
+
+@flax.struct.dataclass
+class Simulator:
+    """The frozen simulator: a trained world model with its static spec, and the environment it stands for (whose
+    termination rule ends rollouts). A pytree whose leaves are the model's arrays (spec and env are part of its
+    structure), so jitted functions take it as an argument and do not embed the model as constants."""
+
+    spec: WorldModelSpec = flax.struct.field(pytree_node=False)
+    env: EnvSpec = flax.struct.field(pytree_node=False)
+    world_model: WorldModel
 
 
 class SyntheticBatch(NamedTuple):
@@ -127,10 +152,12 @@ def sensitivity(spec: WorldModelSpec, wm: WorldModel, states, actions, pad, hidd
     return spread(samples)[0]
 
 
-def synthesize(spec: WorldModelSpec, wm: WorldModel, env: EnvSpec, traj: Trajectories, policy: PolicyView,
-               policy_params, key: jax.Array, thresholds: Thresholds, switches: VettingSwitches,
-               num_rollouts: int, horizon: int, noise: float) -> SyntheticBatch:
-    """B = num_rollouts rollouts of `horizon` steps from uniformly drawn real windows."""
+def synthesize(sim: Simulator, traj: Trajectories, policy: PolicyView, policy_params, key: jax.Array,
+               settings: RolloutSettings) -> SyntheticBatch:
+    """B = settings.num_rollouts rollouts of settings.horizon steps from uniformly drawn real windows of `traj`."""
+    spec, wm, env = sim.spec, sim.world_model, sim.env
+    num_rollouts, horizon, noise = settings.num_rollouts, settings.horizon, settings.noise
+    thresholds, switches = settings.thresholds, settings.switches
     k_start, k_roll = jax.random.split(key)
     n = spec.dynamics.history
     t = jax.random.randint(k_start, (num_rollouts,), 0, traj.rewards.shape[0])
