@@ -247,31 +247,16 @@ class RunningMoments(NamedTuple):
         return jnp.sqrt(self.var)
 
 
-class Optimised(NamedTuple):
-    """Parameters with their optimiser state (no target copy)."""
-
-    params: Any
-    opt_state: Any
-
-    @classmethod
-    def create(cls, params, optimizer: optax.GradientTransformation) -> "Optimised":
-        return cls(params, optimizer.init(params))
-
-    def apply_gradients(self, grads, optimizer: optax.GradientTransformation) -> "Optimised":
-        updates, opt_state = optimizer.update(grads, self.opt_state, self.params)
-        return Optimised(optax.apply_updates(self.params, updates), opt_state)
-
-
 class RNDState(NamedTuple):
-    predictor: Optimised
+    predictor: Learner  # no target
     prior_params: Any  # g: random and never trained
     error_moments: RunningMoments  # of ||f - g||^2 on dataset batches during pretraining
 
 
 class SACRNDState(NamedTuple):
-    actor: Optimised
-    critic: Learner
-    log_alpha: Optimised
+    actor: Learner  # no target
+    critic: Learner  # with its Polyak target
+    log_alpha: Learner  # no target
     rnd: RNDState
     key: jax.Array
 
@@ -305,12 +290,13 @@ class SACRND(NamedTuple):
         key, actor_key, critic_key, predictor_key, prior_key = jax.random.split(key, 5)
         obs, action = jnp.zeros((1, obs_dim)), jnp.zeros((1, action_dim))
         feature, context = self.rnd_streams(obs, action)
-        rnd = RNDState(Optimised.create(self.predictor.init(predictor_key, feature, context), self.rnd_opt),
+        predictor = self.predictor.init(predictor_key, feature, context)
+        rnd = RNDState(Learner.create(predictor, self.rnd_opt, target=False),
                        self.prior.init(prior_key, feature, context), RunningMoments.create())
-        return SACRNDState(Optimised.create(self.actor.init(actor_key, obs), self.actor_opt),
+        log_alpha = jnp.full((), np.log(self.p.init_alpha), jnp.float32)
+        return SACRNDState(Learner.create(self.actor.init(actor_key, obs), self.actor_opt, target=False),
                            Learner.create(self.critic.init(critic_key, obs, action), self.critic_opt),
-                           Optimised.create(jnp.full((), np.log(self.p.init_alpha), jnp.float32), self.alpha_opt),
-                           rnd, key)
+                           Learner.create(log_alpha, self.alpha_opt, target=False), rnd, key)
 
     def act(self, actor_params, obs: jax.Array) -> jax.Array:
         """The deterministic policy used for evaluation: tanh(mean)."""

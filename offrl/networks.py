@@ -97,21 +97,25 @@ class CriticEnsemble(nn.Module):
 
 
 class Learner(NamedTuple):
-    """A network's parameters, its Polyak-averaged target copy and its optimiser state."""
+    """A network's parameters, its optimiser state and its Polyak-averaged target copy, or None where the
+    algorithm keeps no target (`create(..., target=False)`)."""
 
     params: Any
     target_params: Any
     opt_state: Any
 
     @classmethod
-    def create(cls, params, optimizer: optax.GradientTransformation) -> Learner:
-        return cls(params, params, optimizer.init(params))
+    def create(cls, params, optimizer: optax.GradientTransformation, target: bool = True) -> Learner:
+        """Starts with the target (if any) equal to the parameters."""
+        return cls(params, params if target else None, optimizer.init(params))
 
     def apply_gradients(self, grads, optimizer: optax.GradientTransformation) -> Learner:
         updates, opt_state = optimizer.update(grads, self.opt_state, self.params)
         return self._replace(params=optax.apply_updates(self.params, updates), opt_state=opt_state)
 
     def update_target(self, tau: float) -> Learner:
+        if self.target_params is None:
+            raise ValueError("this Learner keeps no target copy: create it with target=True")
         return self._replace(target_params=optax.incremental_update(self.params, self.target_params, tau))
 
 

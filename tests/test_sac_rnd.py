@@ -12,7 +12,6 @@ from algorithms import sac_rnd
 from algorithms.sac_rnd import (
     SACRND,
     InputMoments,
-    Optimised,
     RNDState,
     RunningMoments,
     SACRNDConfig,
@@ -20,7 +19,7 @@ from algorithms.sac_rnd import (
     make_algorithm,
 )
 from offrl.config import load_config
-from offrl.networks import export_actor
+from offrl.networks import Learner, export_actor
 from offrl.policies import load_policy
 from tests.conftest import random_transitions
 
@@ -242,7 +241,7 @@ def test_update_order_matches_the_official_one(setup, computed):
 def test_bonus_is_zero_when_the_predictor_equals_the_prior(setup):
     sr, state, b = setup
     twin = sr._replace(predictor=sr.prior)  # the predictor network made the prior itself
-    rnd = RNDState(Optimised(state.rnd.prior_params, ()), state.rnd.prior_params, state.rnd.error_moments)
+    rnd = RNDState(Learner(state.rnd.prior_params, None, ()), state.rnd.prior_params, state.rnd.error_moments)
 
     @jax.jit
     def bonus_and_grads(rnd):
