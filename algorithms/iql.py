@@ -47,7 +47,7 @@ import optax
 from offrl.config import TrainConfig, load_config
 from offrl.datasets import Transitions
 from offrl.networks import MLP, CriticEnsemble, Learner
-from offrl.replay import sample_uniform
+from offrl.replay import uniform_epoch
 from offrl.training import Algorithm, load_training_data, train
 
 LOG_STD_MIN, LOG_STD_MAX = -20.0, 2.0
@@ -216,17 +216,7 @@ class IQL(NamedTuple):
 
 def make_epoch(iql: IQL, updates_per_epoch: int, unroll: int = 1):
     """One seed's epoch: `updates_per_epoch` updates in one scan, each on a fresh uniform batch."""
-
-    def epoch(state: IQLState, data: Transitions):
-        def step(state, _):
-            key, sample_key = jax.random.split(state.key)
-            batch = sample_uniform(sample_key, data, (iql.p.batch_size,))
-            return iql.update(state._replace(key=key), batch)
-
-        state, info = jax.lax.scan(step, state, length=updates_per_epoch, unroll=unroll)
-        return state, jax.tree.map(jnp.mean, info)
-
-    return epoch
+    return uniform_epoch(iql.update, (iql.p.batch_size,), updates_per_epoch, unroll)
 
 
 def policy_params(state: IQLState):

@@ -27,7 +27,7 @@ import optax
 from offrl.config import TrainConfig, load_config
 from offrl.datasets import Transitions
 from offrl.networks import CriticEnsemble, DeterministicActor, Learner
-from offrl.replay import sample_uniform
+from offrl.replay import uniform_epoch
 from offrl.training import Algorithm, load_training_data, train
 
 
@@ -151,22 +151,14 @@ class ActorCritic(NamedTuple):
 
 
 def make_epoch(ac: ActorCritic, updates_per_epoch: int, unroll: int = 1):
-    """One seed's epoch: `updates_per_epoch` updates as a scan over groups of policy_freq updates."""
+    """One seed's epoch: `updates_per_epoch` updates as a scan over groups of policy_freq updates, each group on
+    policy_freq fresh uniform batches."""
     p = ac.p
     if updates_per_epoch % p.policy_freq:
         raise ValueError(f"updates_per_epoch ({updates_per_epoch}) must be a multiple of "
                          f"{ac.section}.policy_freq ({p.policy_freq})")
 
-    def epoch(state: ReBRACState, data: Transitions):
-        def step(state, _):
-            key, sample_key = jax.random.split(state.key)
-            batches = sample_uniform(sample_key, data, (p.policy_freq, p.batch_size))
-            return ac.update_group(state._replace(key=key), batches)
-
-        state, info = jax.lax.scan(step, state, length=updates_per_epoch // p.policy_freq, unroll=unroll)
-        return state, jax.tree.map(jnp.mean, info)
-
-    return epoch
+    return uniform_epoch(ac.update_group, (p.policy_freq, p.batch_size), updates_per_epoch // p.policy_freq, unroll)
 
 
 def offline_algorithm(name: str, ac: ActorCritic, config: TrainConfig, obs_dim: int, action_dim: int) -> Algorithm:

@@ -70,7 +70,7 @@ import optax
 from offrl.config import TrainConfig, load_config
 from offrl.datasets import Transitions
 from offrl.networks import CriticEnsemble, Learner, pytorch_uniform, uniform
-from offrl.replay import sample_uniform
+from offrl.replay import uniform_epoch
 from offrl.training import Algorithm, load_training_data, train
 
 
@@ -387,22 +387,10 @@ class SACRND(NamedTuple):
 
 
 def make_epochs(sr: SACRND, updates_per_epoch: int, unroll: int = 1):
-    """One seed's RND pretraining epoch and SAC epoch, each a scan over `updates_per_epoch` updates."""
-    p = sr.p
-
-    def scan(update):
-        def epoch(state: SACRNDState, data: Transitions):
-            def step(state, _):
-                key, sample_key = jax.random.split(state.key)
-                batch = sample_uniform(sample_key, data, (p.batch_size,))
-                return update(state._replace(key=key), batch)
-
-            state, info = jax.lax.scan(step, state, length=updates_per_epoch, unroll=unroll)
-            return state, jax.tree.map(jnp.mean, info)
-
-        return epoch
-
-    return scan(sr.update_rnd), scan(sr.update)
+    """One seed's RND pretraining epoch and SAC epoch, each a scan over `updates_per_epoch` updates, each update on
+    a fresh uniform batch."""
+    return tuple(uniform_epoch(update, (sr.p.batch_size,), updates_per_epoch, unroll)
+                 for update in (sr.update_rnd, sr.update))
 
 
 def make_algorithm(config: SACRNDConfig, obs_dim: int, action_dim: int, moments: InputMoments) -> Algorithm:

@@ -1,8 +1,10 @@
-"""Transitions on the device: uniform batches from a dataset, and ring buffers for synthetic data."""
+"""Transitions on the device: uniform batches from a dataset, an epoch of updates on them, and ring buffers for
+synthetic data."""
 
 from __future__ import annotations
 
-from typing import NamedTuple
+from collections.abc import Callable
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -14,6 +16,25 @@ def sample_uniform(key: jax.Array, data: Transitions, shape: tuple[int, ...]) ->
     """Transitions drawn uniformly with replacement, with leading dimensions `shape`."""
     idx = jax.random.randint(key, shape, 0, data.rewards.shape[0])
     return jax.tree.map(lambda x: x[idx], data)
+
+
+def uniform_epoch(update: Callable[[Any, Transitions], tuple[Any, dict]], batch_shape: tuple[int, ...], steps: int,
+                  unroll: int = 1) -> Callable[[Any, Transitions], tuple[Any, dict]]:
+    """One seed's epoch as one scan of `steps` steps: each splits the state's `key` (the state is a NamedTuple with a
+    `key` field), draws a batch of `batch_shape` transitions uniformly from the data with one half, and runs
+    `update(state with the other half as key, batch) -> (state, info)`. The epoch, (state, data) -> (state, info),
+    returns the means of info over the steps."""
+
+    def epoch(state, data: Transitions):
+        def step(state, _):
+            key, sample_key = jax.random.split(state.key)
+            batch = sample_uniform(sample_key, data, batch_shape)
+            return update(state._replace(key=key), batch)
+
+        state, info = jax.lax.scan(step, state, length=steps, unroll=unroll)
+        return state, jax.tree.map(jnp.mean, info)
+
+    return epoch
 
 
 class RingBuffer(NamedTuple):
