@@ -31,7 +31,6 @@ morebrac:
   warmup_updates: 2000
   synth_every: 250
   rollouts: 256
-  rollout_length: 5
   synthetic_capacity: 50000
   salient_capacity: 5000
   calibration_windows: 2000

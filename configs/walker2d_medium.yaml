@@ -12,19 +12,8 @@ rebrac:
 world_model:
   datasets: [walker2d-random-v2, walker2d-medium-v2, walker2d-expert-v2]
 
-# MoReBRAC (algorithms/morebrac.py): ReBRAC's betas above, plus synthesis and vetting (MoReBRACParams).
-# Thresholds are numbers or quantiles of the statistic on this dataset ("q0.95").
-morebrac:
-  warmup_updates: 100000
-  synth_every: 1000
-  rollouts: 10000
-  rollout_length: 5
-  E_t: q0.95
-  E_max: q0.99
-  S_t: q0.95
-  D_t: q0.95
-  l_p: q0.5
-  K_pen: 1.0
+# MoReBRAC (algorithms/morebrac.py): ReBRAC's betas above; synthesis and vetting are MoReBRACParams' defaults
+# (its thresholds are quantiles of each statistic on this dataset, such as "q0.95"), so there is no section.
 
 # TD3+BC (algorithms/td3_bc.py), and MORE's actor-critic (algorithms/more.py): TD3BCParams' defaults, which
 # are what CORL's configs/offline/td3_bc/walker2d/medium_v2.yaml sets (all 18 files agree). MORE's own part is
