@@ -26,12 +26,12 @@ Choices:
   step's starting state; the Polyak update comes last.
 - Networks use PyTorch's default nn.Linear initialisation (kernel and bias uniform in +-1/sqrt(fan_in)), as CORL's
   IQL does (offrl.networks with torch_init, not its CORL-JAX default); the actor's initial log std is 0.
-- The reward scale (where `normalize_reward` is on) uses `Dataset.episode_returns`: episodes end at the file's terminal or time-out flags, the
-  time-out step's reward counts, and a cut final episode counts too. CORL's return_reward_range instead splits
-  D4RL's qlearning_dataset (time-out steps already dropped) at terminals or every 1000 transitions, so after a
-  time-out its episodes are shifted by a step or more into the next one, and it leaves out the unfinished last
-  episode. The extremes then differ by a few steps' rewards, or by more when the cut last episode is the
-  extreme one. The scale is written to the run's extra.json.
+- The reward scale (where `normalize_reward` is on) uses `Dataset.episode_returns`: episodes end at the file's
+  terminal or time-out flags, the time-out step's reward counts, and a cut final episode counts too. CORL's
+  return_reward_range instead splits D4RL's qlearning_dataset (time-out steps already dropped) at terminals or
+  every 1000 transitions, so after a time-out its episodes are shifted by a step or more into the next one, and it
+  leaves out the unfinished last episode. The extremes then differ by a few steps' rewards, or by more when the cut
+  last episode is the extreme one. The scale is written to the run's extra.json.
 - The actor's dropout (CORL's `actor_dropout`, None in every locomotion config) is left out.
 """
 
@@ -157,9 +157,9 @@ class IQL(NamedTuple):
     def create(cls, p: IQLParams, action_dim: int, total_updates: int) -> "IQL":
         hidden = (p.hidden_dim,) * p.num_layers
         schedule = optax.cosine_decay_schedule(p.actor_lr, total_updates)
-        return cls(IQLActor(action_dim, hidden, p.iql_deterministic), CriticEnsemble(p.num_critics, hidden, layer_norm=False, torch_init=True),
-                   ValueNetwork(hidden), optax.adam(schedule), optax.adam(p.critic_lr), optax.adam(p.value_lr),
-                   schedule, p)
+        return cls(IQLActor(action_dim, hidden, p.iql_deterministic),
+                   CriticEnsemble(p.num_critics, hidden, layer_norm=False, torch_init=True), ValueNetwork(hidden),
+                   optax.adam(schedule), optax.adam(p.critic_lr), optax.adam(p.value_lr), schedule, p)
 
     def init(self, key: jax.Array, obs_dim: int, action_dim: int) -> IQLState:
         key, actor_key, critic_key, value_key = jax.random.split(key, 4)

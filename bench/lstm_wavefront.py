@@ -2,9 +2,9 @@
 
     PYTHONPATH=. python bench/lstm_wavefront.py [--repeats 10] [--batch 256] [--horizon 5] [--candidates 1024]
 
-Which schedule is faster is a property of the device (world_model/lstm.py describes the two). Needs only the repository's files (no
-git). Default sizes (10-step window, 10 LSTM layers of 128, GRU 512) with hopper's shapes on random data (speed
-does not depend on the values); both schedules get the same parameters. For each workload:
+Which schedule is faster is a property of the device (world_model/lstm.py describes the two). Needs only the
+repository's files (no git). Default sizes (10-step window, 10 LSTM layers of 128, GRU 512) with hopper's shapes on
+random data (speed does not depend on the values); both schedules get the same parameters. For each workload:
 
     train step   jitted value_and_grad of world_model.train.dynamics_loss (batch, horizon; dropout on)
     vetting      jitted world_model.rollouts.candidate_statistics (prefix, last, 10 perturbations, 3 MC passes)

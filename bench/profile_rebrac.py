@@ -39,7 +39,8 @@ def device_kernels(trace_dir: str) -> list[tuple[str, float]]:
             if line.name.startswith("Stream"):
                 kernels += [(event.name, event.duration_ns / 1e3) for event in line.events]
         if not kernels:  # an unexpected trace layout: say what is there
-            print(f"no 'Stream' lines in {plane.name}: " + ", ".join(f"{l.name} ({len(list(l.events))})" for l in lines))
+            found = ", ".join(f"{line.name} ({len(list(line.events))})" for line in lines)
+            print(f"no 'Stream' lines in {plane.name}: {found}")
     return kernels
 
 

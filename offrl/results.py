@@ -6,7 +6,8 @@ A cell is one (algorithm, MoReBRAC variant, dataset). Everything is read from th
 
 Pooling rule: several run folders may fill one cell (seeds split over runs or machines); their seeds are pooled
 when the runs agree on every resolved config field except `POOL_IGNORES` (seeds and bookkeeping) and no seed
-appears twice; the cell's mean and std (ddof 0, as final_scores.json) are then over all pooled seeds. Otherwise the cell is refused with an error that names the runs: first for different datasets
+appears twice; the cell's mean and std (ddof 0, as final_scores.json) are then over all pooled seeds.
+Otherwise the cell is refused with an error that names the runs: first for different datasets
 (`dataset` or `dataset_path` differ as written), then for different update counts (`num_epochs` x
 `updates_per_epoch`, or the updates of the final evaluation), then for any other setting.
 

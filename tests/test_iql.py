@@ -219,7 +219,8 @@ def test_smoke_run_writes_finite_scores(tmp_path, hopper_random_file):
     folder = tmp_path / "iql"
     scores = json.loads((folder / "final_scores.json").read_text())
     assert scores["seeds"] == [0, 1] and scores["updates"] == 10
-    assert np.isfinite(scores["normalized_score"]["per_seed"]).all() and len(scores["normalized_score"]["per_seed"]) == 2
+    per_seed = scores["normalized_score"]["per_seed"]
+    assert np.isfinite(per_seed).all() and len(per_seed) == 2
     assert summary["normalized_score"] == scores["normalized_score"]
     scale = json.loads((folder / "extra.json").read_text())["reward_scale"]
     assert scale == pytest.approx(reward_scale(load_dataset(dataset_path=hopper_random_file).episode_returns))

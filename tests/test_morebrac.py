@@ -26,8 +26,8 @@ from world_model.sequences import load_trajectories, make_trajectories
 from world_model.train import WorldModelConfig, world_model_for
 from world_model.vetting import Thresholds
 
-WM = {"history": 3, "lstm_layers": 2, "lstm_hidden": 16, "gru_hidden": 16, "horizon": 2, "batch_size": 64, "max_epochs": 1,
-          "steps_per_epoch": 20, "vae_hidden": 32, "vae_steps": 50, "val_windows": 256}
+WM = {"history": 3, "lstm_layers": 2, "lstm_hidden": 16, "gru_hidden": 16, "horizon": 2, "batch_size": 64,
+      "max_epochs": 1, "steps_per_epoch": 20, "vae_hidden": 32, "vae_steps": 50, "val_windows": 256}
 
 
 def marked(n, value, obs_dim=11, act_dim=3):

@@ -22,7 +22,8 @@ from offrl.tables import PlannedRun, ablation_table, main, main_table, plan_runs
 def _other_config(section: str):
     """A config class shaped like the other algorithms' (shared fields plus one section of their own)."""
     params = dataclasses.make_dataclass(f"{section}_params", [("alpha", float, 2.5)])
-    return dataclasses.make_dataclass(f"{section}_config", [(section, params, dataclasses.field(default_factory=params))],
+    return dataclasses.make_dataclass(f"{section}_config",
+                                      [(section, params, dataclasses.field(default_factory=params))],
                                       bases=(TrainConfig,))
 
 
@@ -113,7 +114,7 @@ def test_builder_prints_the_run_folders_of_each_cell(paper_runs, tmp_path, capsy
     out = capsys.readouterr().out
     line = next(x for x in out.splitlines() if x.strip().startswith("hopper-medium-v2 / ReBRAC:"))
     assert "2 seeds [0, 1]" in line and "400 updates" in line
-    assert str(paper_runs / "rebrac-hopper-medium-v2-a") in line and str(paper_runs / "rebrac-hopper-medium-v2-b") in line
+    assert all(str(paper_runs / f"rebrac-hopper-medium-v2-{run}") in line for run in "ab")
     assert "no_vae" not in out.split("| Dataset")[0]  # the ablation variant is not a main-table cell
 
 

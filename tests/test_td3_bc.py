@@ -150,7 +150,8 @@ def test_main_smoke_run(tmp_path, hopper_random_file):
     folder = tmp_path / "smoke"
     scores = json.loads((folder / "final_scores.json").read_text())
     assert scores["seeds"] == [0] and scores["updates"] == 8
-    assert np.isfinite(scores["normalized_score"]["per_seed"]).all() and len(scores["normalized_score"]["per_seed"]) == 1
+    per_seed = scores["normalized_score"]["per_seed"]
+    assert np.isfinite(per_seed).all() and len(per_seed) == 1
     assert np.isfinite(scores["normalized_score"]["mean"])
     records = [json.loads(line) for line in (folder / "metrics.jsonl").read_text().splitlines()]
     losses = [r for r in records if "critic_loss" in r]

@@ -27,8 +27,8 @@ from world_model.vetting import (
     spread,
 )
 
-TINY = {"history": 3, "lstm_layers": 2, "lstm_hidden": 16, "gru_hidden": 16, "horizon": 3, "batch_size": 64, "max_epochs": 2,
-            "steps_per_epoch": 20, "vae_hidden": 32, "vae_steps": 50, "val_windows": 256}
+TINY = {"history": 3, "lstm_layers": 2, "lstm_hidden": 16, "gru_hidden": 16, "horizon": 3, "batch_size": 64,
+        "max_epochs": 2, "steps_per_epoch": 20, "vae_hidden": 32, "vae_steps": 50, "val_windows": 256}
 
 
 def flat_arrays(episode_lengths, obs_dim=2, act_dim=1, seed=0, terminal_last=None):
@@ -365,7 +365,8 @@ def test_lstm_schedule_is_not_in_the_fingerprint_and_is_checked(hopper_random_fi
         WorldModelConfig(lstm_schedule="diag")
     with pytest.raises(ValueError, match=r"DynamicsSpec.lstm_schedule must be one of 'layers', 'wavefront'"):
         DynamicsSpec(2, 1, lstm_schedule="Wavefront")
-    with pytest.raises(ValueError, match=r"DynamicsSpec.lstm_schedule must be one of 'layers', 'wavefront', got 'auto'"):
+    with pytest.raises(ValueError,
+                       match=r"DynamicsSpec.lstm_schedule must be one of 'layers', 'wavefront', got 'auto'"):
         DynamicsSpec(2, 1, lstm_schedule="auto")  # a spec is concrete: configs resolve "auto" before building one
     from offrl.config import ConfigError, load_config
 
