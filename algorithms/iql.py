@@ -26,12 +26,12 @@ Choices:
   step's starting state; the Polyak update comes last.
 - Networks use PyTorch's default nn.Linear initialisation (kernel and bias uniform in +-1/sqrt(fan_in)), as CORL's
   IQL does (offrl.networks with torch_init, not its CORL-JAX default); the actor's initial log std is 0.
-- The reward scale (where `normalize_reward` is on) uses `Dataset.episode_returns`: episodes end at the file's terminal or time-out flags, the
-  time-out step's reward counts, and a cut final episode counts too. CORL's return_reward_range instead splits
-  D4RL's qlearning_dataset (time-out steps already dropped) at terminals or every 1000 transitions, so after a
-  time-out its episodes are shifted by a step or more into the next one, and it leaves out the unfinished last
-  episode. The extremes then differ by a few steps' rewards, or by more when the cut last episode is the
-  extreme one. The scale is written to the run's extra.json.
+- The reward scale (where `normalize_reward` is on) uses `Dataset.episode_returns`: episodes end at the file's
+  terminal or time-out flags, the time-out step's reward counts, and a cut final episode counts too. CORL's
+  return_reward_range instead splits D4RL's qlearning_dataset (time-out steps already dropped) at terminals or
+  every 1000 transitions, so after a time-out its episodes are shifted by a step or more into the next one, and it
+  leaves out the unfinished last episode. The extremes then differ by a few steps' rewards, or by more when the cut
+  last episode is the extreme one. The scale is written to the run's extra.json.
 - The actor's dropout (CORL's `actor_dropout`, None in every locomotion config) is left out.
 """
 
@@ -48,7 +48,7 @@ from offrl.cli import run_main
 from offrl.config import TrainConfig, at_least, check_td_learning, in_range, load_config, positive_finite
 from offrl.datasets import DatasetError, Transitions
 from offrl.networks import MLP, CriticEnsemble, Learner
-from offrl.replay import sample_uniform
+from offrl.replay import uniform_epoch
 from offrl.training import Algorithm, load_training_data, train
 
 LOG_STD_MIN, LOG_STD_MAX = -20.0, 2.0
@@ -166,9 +166,9 @@ class IQL(NamedTuple):
     def create(cls, p: IQLParams, action_dim: int, total_updates: int) -> "IQL":
         hidden = (p.hidden_dim,) * p.num_layers
         schedule = optax.cosine_decay_schedule(p.actor_lr, total_updates)
-        return cls(IQLActor(action_dim, hidden, p.iql_deterministic), CriticEnsemble(p.num_critics, hidden, layer_norm=False, torch_init=True),
-                   ValueNetwork(hidden), optax.adam(schedule), optax.adam(p.critic_lr), optax.adam(p.value_lr),
-                   schedule, p)
+        return cls(IQLActor(action_dim, hidden, p.iql_deterministic),
+                   CriticEnsemble(p.num_critics, hidden, layer_norm=False, torch_init=True), ValueNetwork(hidden),
+                   optax.adam(schedule), optax.adam(p.critic_lr), optax.adam(p.value_lr), schedule, p)
 
     def init(self, key: jax.Array, obs_dim: int, action_dim: int) -> IQLState:
         key, actor_key, critic_key, value_key = jax.random.split(key, 4)
@@ -225,17 +225,7 @@ class IQL(NamedTuple):
 
 def make_epoch(iql: IQL, updates_per_epoch: int, unroll: int = 1):
     """One seed's epoch: `updates_per_epoch` updates in one scan, each on a fresh uniform batch."""
-
-    def epoch(state: IQLState, data: Transitions):
-        def step(state, _):
-            key, sample_key = jax.random.split(state.key)
-            batch = sample_uniform(sample_key, data, (iql.p.batch_size,))
-            return iql.update(state._replace(key=key), batch)
-
-        state, info = jax.lax.scan(step, state, length=updates_per_epoch, unroll=unroll)
-        return state, jax.tree.map(jnp.mean, info)
-
-    return epoch
+    return uniform_epoch(iql.update, (iql.p.batch_size,), updates_per_epoch, unroll)
 
 
 def policy_params(state: IQLState):

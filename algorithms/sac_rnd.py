@@ -71,7 +71,7 @@ from offrl.cli import run_main
 from offrl.config import FieldError, TrainConfig, at_least, check_td_learning, load_config, positive_finite
 from offrl.datasets import Transitions
 from offrl.networks import CriticEnsemble, Learner, pytorch_uniform, uniform
-from offrl.replay import sample_uniform
+from offrl.replay import uniform_epoch
 from offrl.training import Algorithm, load_training_data, train
 
 
@@ -267,31 +267,16 @@ class RunningMoments(NamedTuple):
         return jnp.sqrt(self.var)
 
 
-class Optimised(NamedTuple):
-    """Parameters with their optimiser state (no target copy)."""
-
-    params: Any
-    opt_state: Any
-
-    @classmethod
-    def create(cls, params, optimizer: optax.GradientTransformation) -> "Optimised":
-        return cls(params, optimizer.init(params))
-
-    def apply_gradients(self, grads, optimizer: optax.GradientTransformation) -> "Optimised":
-        updates, opt_state = optimizer.update(grads, self.opt_state, self.params)
-        return Optimised(optax.apply_updates(self.params, updates), opt_state)
-
-
 class RNDState(NamedTuple):
-    predictor: Optimised
+    predictor: Learner  # no target
     prior_params: Any  # g: random and never trained
     error_moments: RunningMoments  # of ||f - g||^2 on dataset batches during pretraining
 
 
 class SACRNDState(NamedTuple):
-    actor: Optimised
-    critic: Learner
-    log_alpha: Optimised
+    actor: Learner  # no target
+    critic: Learner  # with its Polyak target
+    log_alpha: Learner  # no target
     rnd: RNDState
     key: jax.Array
 
@@ -325,12 +310,13 @@ class SACRND(NamedTuple):
         key, actor_key, critic_key, predictor_key, prior_key = jax.random.split(key, 5)
         obs, action = jnp.zeros((1, obs_dim)), jnp.zeros((1, action_dim))
         feature, context = self.rnd_streams(obs, action)
-        rnd = RNDState(Optimised.create(self.predictor.init(predictor_key, feature, context), self.rnd_opt),
+        predictor = self.predictor.init(predictor_key, feature, context)
+        rnd = RNDState(Learner.create(predictor, self.rnd_opt, target=False),
                        self.prior.init(prior_key, feature, context), RunningMoments.create())
-        return SACRNDState(Optimised.create(self.actor.init(actor_key, obs), self.actor_opt),
+        log_alpha = jnp.full((), np.log(self.p.init_alpha), jnp.float32)
+        return SACRNDState(Learner.create(self.actor.init(actor_key, obs), self.actor_opt, target=False),
                            Learner.create(self.critic.init(critic_key, obs, action), self.critic_opt),
-                           Optimised.create(jnp.full((), np.log(self.p.init_alpha), jnp.float32), self.alpha_opt),
-                           rnd, key)
+                           Learner.create(log_alpha, self.alpha_opt, target=False), rnd, key)
 
     def act(self, actor_params, obs: jax.Array) -> jax.Array:
         """The deterministic policy used for evaluation: tanh(mean)."""
@@ -421,22 +407,10 @@ class SACRND(NamedTuple):
 
 
 def make_epochs(sr: SACRND, updates_per_epoch: int, unroll: int = 1):
-    """One seed's RND pretraining epoch and SAC epoch, each a scan over `updates_per_epoch` updates."""
-    p = sr.p
-
-    def scan(update):
-        def epoch(state: SACRNDState, data: Transitions):
-            def step(state, _):
-                key, sample_key = jax.random.split(state.key)
-                batch = sample_uniform(sample_key, data, (p.batch_size,))
-                return update(state._replace(key=key), batch)
-
-            state, info = jax.lax.scan(step, state, length=updates_per_epoch, unroll=unroll)
-            return state, jax.tree.map(jnp.mean, info)
-
-        return epoch
-
-    return scan(sr.update_rnd), scan(sr.update)
+    """One seed's RND pretraining epoch and SAC epoch, each a scan over `updates_per_epoch` updates, each update on
+    a fresh uniform batch."""
+    return tuple(uniform_epoch(update, (sr.p.batch_size,), updates_per_epoch, unroll)
+                 for update in (sr.update_rnd, sr.update))
 
 
 def make_algorithm(config: SACRNDConfig, obs_dim: int, action_dim: int, moments: InputMoments) -> Algorithm:
