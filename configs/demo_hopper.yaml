@@ -38,6 +38,5 @@ morebrac:
 more:  # MORE (algorithms/more.py) on the same demo: its synthesis cadence fits the 500-update epochs too
   synth_every: 250
   rollouts: 256
-  rollout_length: 5
   synthetic_capacity: 50000
   calibration_windows: 2000
