@@ -1,12 +1,15 @@
 """Configuration: one YAML file per dataset, shared fields at the top and one section per algorithm.
 
     dataset: walker2d-medium-v2
-    rebrac:   {actor_bc_coef: 0.05, critic_bc_coef: 0.1}
-    morebrac: {...}
+    algo_a: {actor_lr: 3e-4, batch_size: 256}
+    algo_b: {...}
 
-An algorithm reads the shared fields and its own section; the sections of other algorithms are skipped, and any
-other key is an error. Every field can be overridden on the command line (`--num_seeds 5`,
-`--rebrac.actor_bc_coef 0.1`); pyrallis builds the options and the --help text from the config dataclass.
+A config class is the shared fields (`TrainConfig`) plus its sections, fields whose type is a dataclass
+(`section_fields`). It reads the shared fields and its sections; any other key whose value is a mapping is another
+program's section and is skipped, unless its name is one edit away from one of the class's own sections (a
+misspelling, refused); any other key is an error. Every field can be overridden on the command line
+(`--num_seeds 5`, `--algo_a.actor_lr 1e-3`); pyrallis builds the options and the --help text from the config
+dataclass.
 
 Values mean what they say. Options are matched by their full names only (`--num_s` is an error, not num_seeds);
 booleans are true/false, yes/no or 1/0 (any case), integers are whole numbers (1.5 is refused, not truncated),
@@ -59,8 +62,6 @@ WANDB_MODES = ("online", "offline", "disabled")
 # What `--resume DIR` may change: how long the run goes on and how it is run or logged, not what it trains.
 RESUME_OVERRIDES = ("num_epochs", "time_limit_minutes", "eval_every", "num_devices", "scan_unroll", "wandb_mode",
                     "wandb_project", "world_model.cache_dir", "world_model.lstm_schedule")
-# Sections that algorithms of this project read from the shared per-dataset files.
-ALGORITHM_SECTIONS = ("rebrac", "morebrac", "world_model", "td3_bc", "iql", "sac_rnd", "more")
 
 
 @dataclass
@@ -127,16 +128,45 @@ class ConfigError(ExpectedError, ValueError):
 C = TypeVar("C", bound=TrainConfig)
 
 
-def select_fields(raw: dict, config_class: type, sections: tuple[str, ...], source: str) -> dict:
-    """The part of a config mapping that `config_class` reads; unknown keys raise a ConfigError."""
+def section_fields(config_class: type) -> tuple[str, ...]:
+    """The sections of a config class: its fields whose type is a dataclass, in field order."""
+    hints = typing.get_type_hints(config_class)
+    return tuple(f.name for f in dataclasses.fields(config_class) if dataclasses.is_dataclass(hints[f.name]))
+
+
+def one_edit_apart(a: str, b: str) -> bool:
+    """Whether `b` is `a` with one character inserted, deleted, replaced, or two neighbours swapped."""
+    if a == b or abs(len(a) - len(b)) > 1:
+        return False
+    if len(a) == len(b):
+        differ = [i for i in range(len(a)) if a[i] != b[i]]
+        return len(differ) == 1 or (len(differ) == 2 and differ[1] == differ[0] + 1
+                                    and a[differ[0]] == b[differ[1]] and a[differ[1]] == b[differ[0]])
+    short, long = sorted((a, b), key=len)
+    return any(long[:i] + long[i + 1:] == short for i in range(len(long)))
+
+
+def select_fields(raw: dict, config_class: type, sections: tuple[str, ...] | None, source: str) -> dict:
+    """The part of a config mapping that `config_class` reads: its shared fields and the sections named in
+    `sections` (None: all of its sections). A key that is no field of the class is another program's section
+    when its value is a mapping, and skipped; a misspelt section (one edit from one of the class's own) and any
+    other key raise a ConfigError."""
     if not isinstance(raw, dict):
         raise ConfigError(f"{source}: expected a mapping of config fields, got {type(raw).__name__}")
-    fields = {f.name for f in dataclasses.fields(config_class)}
-    unknown = sorted(set(raw) - fields - set(ALGORITHM_SECTIONS))
+    fields = [f.name for f in dataclasses.fields(config_class)]
+    own = section_fields(config_class)
+    sections = own if sections is None else tuple(sections)
+    other = sorted(k for k, v in raw.items() if k not in fields and isinstance(v, dict))
+    misspelt = [(k, s) for k in other for s in own if one_edit_apart(k, s)]
+    if misspelt:
+        shown = ", ".join(f"{k!r} (did you mean {s!r}?)" for k, s in misspelt)
+        raise ConfigError(f"{source}: unknown config section {shown}; {config_class.__name__} reads the sections "
+                          f"{list(own)}")
+    unknown = sorted(set(raw) - set(fields) - set(other))
     if unknown:
-        raise ConfigError(f"{source}: unknown config keys {unknown}; allowed: {sorted(fields)} and the "
-                          f"algorithm sections {list(ALGORITHM_SECTIONS)}")
-    return {k: v for k, v in raw.items() if k in fields and (k in sections or k not in ALGORITHM_SECTIONS)}
+        raise ConfigError(f"{source}: unknown config keys {unknown}; allowed: {sorted(fields)}, and other "
+                          f"programs' sections (mappings) are skipped")
+    return {k: v for k, v in raw.items() if k in fields and (k in sections or k not in own)}
 
 
 # Decoding. Command-line values stay the strings the user typed (`_Typed`) and are read by the field's type; YAML
@@ -277,7 +307,7 @@ def decode_dataclass(cls: type, raw: dict, source: str, prefix: str = ""):
 
 # Checks of values, run by load_config on the decoded config (`validate_config`): each config dataclass may define
 # `validate(self)`, which raises FieldError(field, message) with the field's own name; the error that reaches the
-# user names it dotted ("rebrac.policy_freq must be at least 1, got 0").
+# user names it dotted ("<section>.batch_size must be at least 1, got 0").
 class FieldError(ConfigError):
     def __init__(self, field: str, message: str):
         super().__init__(f"{field} {message}")
@@ -385,14 +415,20 @@ def _set_dotted(tree: dict, dotted: str, value, source: str) -> None:
     node[leaf] = value
 
 
-def load_config(config_class: type[C], sections: str | tuple[str, ...], argv: list[str] | None = None,
+def load_config(config_class: type[C], sections: str | tuple[str, ...] | None = None, argv: list[str] | None = None,
                 starts_run: bool = True) -> C:
     """Build `config_class` from `--config FILE` (or `--resume DIR`'s saved config) and command-line overrides,
-    reading the shared fields and the named algorithm sections; every value is decoded by its field's type and
-    checked (`validate_config`) before anything runs. Raises ConfigError naming the field. With `starts_run` (a
-    training script's config), a `run_name` whose folder holds a run already is refused here too (RunDirError), and
-    `--resume DIR` must name a run of `config_class.algorithm` and may change only RESUME_OVERRIDES."""
-    sections = (sections,) if isinstance(sections, str) else tuple(sections)
+    reading the shared fields and the named sections of the class (None: all of them; a section not named keeps
+    its defaults); every value is decoded by its field's type and checked (`validate_config`) before anything
+    runs. Raises ConfigError naming the field. With `starts_run` (a training script's config), a `run_name` whose
+    folder holds a run already is refused here too (RunDirError), and `--resume DIR` must name a run of
+    `config_class.algorithm` and may change only RESUME_OVERRIDES."""
+    if sections is not None:
+        sections = (sections,) if isinstance(sections, str) else tuple(sections)
+        not_sections = sorted(set(sections) - set(section_fields(config_class)))
+        if not_sections:
+            raise TypeError(f"load_config: {not_sections} are no sections of {config_class.__name__} "
+                            f"(its sections: {list(section_fields(config_class))})")
     argv = list(sys.argv[1:] if argv is None else argv)
     given = vars(_Parser(config_class).parse_args(argv))  # --help prints and exits here
     path, resume = given.pop("config", ""), given.pop("resume", "")
@@ -403,7 +439,7 @@ def load_config(config_class: type[C], sections: str | tuple[str, ...], argv: li
     from offrl import run_dir  # here: run_dir reads this module
 
     if resume:
-        run_dir.check_resumable(resume, config_class.algorithm if starts_run else "")
+        run_dir.check_resumable(resume, config_class.algorithm if starts_run else "", section_fields(config_class))
         path = os.path.join(resume, "config.yaml")
     raw = {}
     if path:

@@ -2,7 +2,7 @@
 
     runs/<name>/config.yaml         the resolved config, rewritten when `--resume` changes a field (num_epochs, the
                                     time limit): what the run now is; `--resume runs/<name>` reads it back
-    runs/<name>/run.json            what the folder holds: {"algorithm": "rebrac"}
+    runs/<name>/run.json            what the folder holds: {"algorithm": <the config class's `algorithm`>}
     runs/<name>/metrics.jsonl       one line per epoch (training means) and per evaluation, per-seed lists
     runs/<name>/checkpoint.msgpack  the training state of all seeds after the last evaluation, with a checksum
     runs/<name>/final_scores.json   per-seed and mean +/- std normalised score and return of the last evaluation,
@@ -31,7 +31,7 @@ import numpy as np
 import yaml
 
 from offrl.cli import ExpectedError
-from offrl.config import dataset_label
+from offrl.config import dataset_label, section_fields
 
 CHECKPOINT_MAGIC = b"OFFRL-CHECKPOINT-1\n"
 # The files a run writes: a folder holding any of them holds a run.
@@ -55,22 +55,23 @@ def holds_run(folder: Path) -> bool:
 
 
 def folder_algorithm(folder: Path) -> str:
-    """The algorithm of the run in `folder`: run.json's, or for folders written before it the most specific
-    algorithm section of config.yaml ('' when neither tells)."""
-    folder = Path(folder)
-    meta = folder / "run.json"
-    if meta.exists():
-        try:
-            return str(json.loads(meta.read_text()).get("algorithm", ""))
-        except (json.JSONDecodeError, AttributeError) as error:
-            raise RunDirError(f"{meta}: not readable as a run's meta file ({error})") from None
-    from offrl.results import SPECIFICITY  # the tables' rule for older folders
-
-    try:
-        config = yaml.safe_load((folder / "config.yaml").read_text()) or {}
-    except (OSError, yaml.YAMLError):
+    """The algorithm of the run in `folder` as its run.json records it ('' for a folder written before run.json)."""
+    meta = Path(folder) / "run.json"
+    if not meta.exists():
         return ""
-    return next((name for name in SPECIFICITY if isinstance(config.get(name), dict)), "")
+    try:
+        return str(json.loads(meta.read_text()).get("algorithm", ""))
+    except (json.JSONDecodeError, AttributeError) as error:
+        raise RunDirError(f"{meta}: not readable as a run's meta file ({error})") from None
+
+
+def folder_sections(folder: Path) -> tuple[str, ...]:
+    """The sections of the config.yaml in `folder`: its top-level keys that hold a mapping (() when unreadable)."""
+    try:
+        config = yaml.safe_load((Path(folder) / "config.yaml").read_text()) or {}
+    except (OSError, yaml.YAMLError):
+        return ()
+    return tuple(k for k, v in config.items() if isinstance(v, dict)) if isinstance(config, dict) else ()
 
 
 def write_atomic(path: Path, data: bytes) -> None:
@@ -138,7 +139,7 @@ class RunDir:
         `write_config` once its checkpoint has loaded."""
         if config.resume:
             folder = Path(config.resume)
-            check_resumable(folder, algorithm)
+            check_resumable(folder, algorithm, section_fields(type(config)))
             return cls(folder, config, algorithm)
         folder = new_run_folder(config, algorithm)
         run = cls(folder, config, algorithm)
@@ -239,12 +240,20 @@ def new_run_folder(config, algorithm: str) -> Path:
     return folder
 
 
-def check_resumable(folder: Path, algorithm: str) -> None:
-    """`folder` holds a run of `algorithm`; else a RunDirError saying what it holds."""
+def check_resumable(folder: Path, algorithm: str, sections: tuple[str, ...] | None = None) -> None:
+    """`folder` holds a run of `algorithm` (nothing is checked when `algorithm` is ''); else a RunDirError saying
+    what it holds. A folder written before run.json holds a run of another algorithm when its config.yaml's
+    sections are not `sections`, those of the config class resuming it (when given)."""
     folder = Path(folder)
     if not (folder / "config.yaml").exists():
         raise RunDirError(f"--resume {folder}: no config.yaml there; is it a run folder of this project?")
+    if not algorithm:
+        return
     held = folder_algorithm(folder)
-    if algorithm and held and held != algorithm:
+    if held and held != algorithm:
         raise RunDirError(f"--resume {folder}: the folder holds a {held} run, and this script trains {algorithm}; "
                           f"resume it with algorithms/{held}.py")
+    if not held and sections is not None and set(folder_sections(folder)) != set(sections):
+        raise RunDirError(f"--resume {folder}: the folder holds a run of another algorithm (its config.yaml has the "
+                          f"sections {sorted(folder_sections(folder))}, and this script, {algorithm}, reads "
+                          f"{sorted(sections)}); resume it with the script that wrote it")

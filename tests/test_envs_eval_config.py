@@ -114,6 +114,17 @@ def test_other_algorithms_sections_are_skipped(tmp_path):
     path = tmp_path / "c.yaml"
     path.write_text("dataset: hopper-medium-v2\nmorebrac:\n  anything: 1\nrebrac:\n  actor_bc_coef: 0.2\n")
     assert load_config(ReBRACConfig, "rebrac", ["--config", str(path)]).rebrac.actor_bc_coef == 0.2
+    # Any mapping that is no field of the class is another program's section, whatever its name ...
+    path.write_text("dataset: hopper-medium-v2\nsome_new_algorithm:\n  alpha: 1\nrebrac:\n  actor_bc_coef: 0.2\n")
+    assert load_config(ReBRACConfig, "rebrac", ["--config", str(path)]).rebrac.actor_bc_coef == 0.2
+    # ... except a misspelling of one of its own sections, which would silently lose its settings.
+    for typo in ("rebrca", "rebac", "rebracs", "Rebrac"):
+        path.write_text(f"dataset: hopper-medium-v2\n{typo}:\n  actor_bc_coef: 0.2\n")
+        with pytest.raises(ConfigError, match=rf"unknown config section '{typo}' \(did you mean 'rebrac'\?\)"):
+            load_config(ReBRACConfig, "rebrac", ["--config", str(path)])
+    path.write_text("dataset: hopper-medium-v2\nsome_new_algorithm: 1\n")  # a scalar is no section
+    with pytest.raises(ConfigError, match=r"unknown config keys \['some_new_algorithm'\]"):
+        load_config(ReBRACConfig, "rebrac", ["--config", str(path)])
 
 
 def test_wrong_types_are_errors(tmp_path):

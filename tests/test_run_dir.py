@@ -12,7 +12,7 @@ import offrl.training
 from algorithms import rebrac, td3_bc
 from offrl.config import ConfigError, TrainConfig
 from offrl.results import dataset_row, find_runs, group_cells
-from offrl.run_dir import RunDir, RunDirError, read_checkpoint
+from offrl.run_dir import RunDir, RunDirError, check_resumable, read_checkpoint
 
 TINY = ["--num_epochs", "2", "--updates_per_epoch", "4", "--eval_every", "2", "--eval_episodes", "1",
         "--num_seeds", "2", "--wandb_mode", "disabled", "--rebrac.hidden_dim", "16", "--rebrac.batch_size", "32"]
@@ -95,8 +95,10 @@ def test_resuming_with_another_algorithm_says_what_the_folder_holds(finished, tm
                                           r"trains td3_bc; resume it with algorithms/rebrac.py"):
         td3_bc.main(["--resume", str(folder)])
     (folder / "run.json").unlink()  # a folder written before run.json: its config's sections tell
-    with pytest.raises(RunDirError, match="the folder holds a rebrac run"):
+    with pytest.raises(RunDirError, match=r"the folder holds a run of another algorithm \(its config.yaml has the "
+                                          r"sections \['rebrac'\], and this script, td3_bc, reads \['td3_bc'\]\)"):
         td3_bc.main(["--resume", str(folder)])
+    check_resumable(folder, "rebrac", ("rebrac",))  # the sections of the script that wrote it: resumable
 
 
 def test_a_checkpoint_of_another_architecture_says_what_it_holds(finished):
