@@ -24,11 +24,11 @@ lint:
 bench:
 	$(PYTHON) bench/rebrac_speed.py --baseline
 
-# The main table, the learning curves and the ablation table from the run folders under RUNS (see offrl/tables.py;
-# `python -m offrl.tables plan` prints the runs that fill them).
+# The main table, the learning curves and the ablation table from the run folders under RUNS (see
+# experiments/tables.py; `python -m experiments.tables plan` prints the runs that fill them).
 RUNS ?= runs
 OUT ?= docs/results
 table:
-	$(PYTHON) -m offrl.tables main $(RUNS) --out $(OUT)
-	$(PYTHON) -m offrl.tables curves $(RUNS) --out $(OUT)
-	$(PYTHON) -m offrl.tables ablation $(RUNS) --out $(OUT)
+	$(PYTHON) -m experiments.tables main $(RUNS) --out $(OUT)
+	$(PYTHON) -m experiments.tables curves $(RUNS) --out $(OUT)
+	$(PYTHON) -m experiments.tables ablation $(RUNS) --out $(OUT)

@@ -39,5 +39,5 @@ python -W ignore algorithms/rebrac.py "${RUN[@]}" --num_epochs "$EPOCHS" --run_n
 python -W ignore algorithms/morebrac.py "${RUN[@]}" "${WM[@]}" --num_epochs "$EPOCHS" --run_name morebrac
 python -W ignore bench/vetting_report.py "${RUN[@]}" "${WM[@]}" --actor "$OUT/runs/morebrac/actor_seed0.npz" \
     | tee "$OUT/vetting_trained.md"
-python -m offrl.tables main "$OUT/runs" --out "$OUT/tables"
-python -m offrl.tables curves "$OUT/runs" --out "$OUT/tables"
+python -m experiments.tables main "$OUT/runs" --out "$OUT/tables"
+python -m experiments.tables curves "$OUT/runs" --out "$OUT/tables"

@@ -292,7 +292,7 @@ class Experiment:
         if runs:
             for what in ("main", "curves"):
                 with open(self.out / "logs" / "tables.log", "ab") as log:
-                    subprocess.run([py, "-m", "offrl.tables", what, *runs, "--out", str(results)], stdout=log,
+                    subprocess.run([py, "-m", "experiments.tables", what, *runs, "--out", str(results)], stdout=log,
                                    stderr=subprocess.STDOUT, cwd=ROOT, check=False)
         (results / "report.md").write_text(self.report())
 

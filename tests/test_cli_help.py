@@ -39,3 +39,17 @@ def test_a_percent_sign_in_a_comment_is_printed_as_written(capsys):
         morebrac.main(["--help"])
     assert "top and bottom 10 % of a round's accepted rewards" in " ".join(capsys.readouterr().out.split())
 
+
+
+def test_the_lab_command_lists_its_subcommands_and_algorithms(capsys):
+    from experiments import registry, tables
+
+    with pytest.raises(SystemExit) as exit_info:
+        tables.main(["--help"])
+    assert exit_info.value.code == 0
+    out = capsys.readouterr().out
+    assert out.startswith("usage: python -m experiments.tables") and "{plan,main,ablation,curves}" in out
+    with pytest.raises(SystemExit):
+        tables.main(["plan", "--help"])
+    out = " ".join(capsys.readouterr().out.split())
+    assert f"default: all of {' '.join(registry.NAMES)}" in out

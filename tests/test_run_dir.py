@@ -10,8 +10,8 @@ import yaml
 
 import offrl.training
 from algorithms import rebrac, td3_bc
+from experiments.results import dataset_row, find_runs, group_cells
 from offrl.config import ConfigError, TrainConfig
-from offrl.results import dataset_row, find_runs, group_cells
 from offrl.run_dir import RunDir, RunDirError, check_resumable, read_checkpoint
 
 TINY = ["--num_epochs", "2", "--updates_per_epoch", "4", "--eval_every", "2", "--eval_episodes", "1",

@@ -13,10 +13,12 @@ import pytest
 
 from algorithms.morebrac import MoReBRACConfig, MoReBRACParams
 from algorithms.rebrac import ReBRACConfig
+from experiments import registry
+from experiments.results import TableError, find_runs, group_cells
+from experiments.runner import PlannedRun, plan_runs
+from experiments.tables import ablation_table, main, main_table, plot_curves
 from offrl.config import TrainConfig
-from offrl.results import ABLATION_FLAGS, TableError, find_runs, group_cells
 from offrl.run_dir import RunDir
-from offrl.tables import PlannedRun, ablation_table, main, main_table, plan_runs, plot_curves
 
 
 def _other_config(section: str):
@@ -197,8 +199,8 @@ def test_ablation_variants_come_from_the_config_not_the_name(tmp_path):
 
 
 def test_ablation_flags_are_morebracs_switches():
-    switches = {f.name for f in dataclasses.fields(MoReBRACParams) if f.type in (bool, "bool")}
-    assert set(ABLATION_FLAGS) == switches
+    switches = {f"morebrac.{f.name}" for f in dataclasses.fields(MoReBRACParams) if f.type in (bool, "bool")}
+    assert {a.field for a in registry.get("morebrac").ablations} == switches
 
 
 def test_curves_write_one_png_per_dataset_type(paper_runs, tmp_path):
@@ -223,7 +225,7 @@ def test_plan_names_runs_and_skips_finished_ones(tmp_path, capsys):
     planned = plan_runs(["rebrac", "morebrac"], ["hopper_medium"], 5, out, num_epochs=10, ablation=True)
     names = [run.name for run in planned]
     assert names[:3] == ["rebrac-hopper-medium-v2", "morebrac-hopper-medium-v2", "morebrac-no_vae-hopper-medium-v2"]
-    assert len(names) == 2 + len(ABLATION_FLAGS)
+    assert len(names) == 2 + len(registry.get("morebrac").ablations)
     assert planned[2].argv() == ["python", "algorithms/morebrac.py", "--config", "configs/hopper_medium.yaml",
                                  "--num_seeds", "5", "--num_epochs", "10", "--output_dir", out, "--run_name",
                                  "morebrac-no_vae-hopper-medium-v2", "--morebrac.use_vae", "false"]
@@ -332,7 +334,7 @@ def test_plan_compares_the_arguments_after_the_separator(tmp_path, capsys):
 
 
 def test_rows_are_named_after_the_file_a_run_read():
-    from offrl.results import dataset_row
+    from experiments.results import dataset_row
 
     assert dataset_row({"dataset": "hopper-medium-v2"}) == ("hopper-medium-v2", "medium", "hopper")
     d4rl_file = {"dataset": "hopper-medium-v2", "dataset_path": "/d/hopper_medium_replay-v2.hdf5"}
@@ -340,3 +342,18 @@ def test_rows_are_named_after_the_file_a_run_read():
     # A self-collected file under a D4RL config is its own row, never the D4RL dataset the config names.
     own = {"dataset": "hopper-medium-v2", "dataset_path": "/d/hopper_sac.hdf5", "env": ""}
     assert dataset_row(own) == ("hopper_sac", "other", "hopper")
+
+
+def test_committed_run_folders_without_run_json_rebuild_their_tables(tmp_path):
+    """docs/results/ holds run folders written before run.json: their algorithm comes from their config sections
+    (experiments.registry.by_sections), and the builder rebuilds the committed tables from them exactly."""
+    results = os.path.join(os.path.dirname(__file__), os.pardir, "docs", "results")
+    short, based = os.path.join(results, "gpu_h100_short_runs"), os.path.join(results, "gpu_h100_model_based_runs")
+    runs = find_runs([os.path.join(short, "runs"), os.path.join(based, "runs")], log=lambda _: None)
+    assert not any(os.path.exists(os.path.join(run.path, "run.json")) for run in runs)
+    assert sorted({run.algorithm for run in runs}) == sorted(registry.NAMES)
+    for folder, command in ((os.path.join(results, "cpu_ablation"), "ablation"), (short, "main")):
+        assert main([command, os.path.join(folder, "runs"), "--out", str(tmp_path / command)]) == 0
+        for suffix in (".md", ".csv"):
+            with open(os.path.join(folder, command + suffix)) as committed:
+                assert (tmp_path / command / (command + suffix)).read_text() == committed.read()

@@ -112,8 +112,8 @@ def test_time_limit_stops_the_run_and_resume_continues_it(tmp_path, hopper_rando
     evaluation schedule): it evaluates, checkpoints and writes its outputs at 12 of 24 updates; the tables count it
     at 12 and refuse to pool it with the full-length run; `--resume` (its limit counted from the resume: epochs 4 to
     6 end 1 to 3 minutes after it, the last one allowed to finish) ends where the uninterrupted run ends."""
-    from offrl.results import TableError, find_runs, group_cells
-    from offrl.tables import main_table
+    from experiments.results import TableError, find_runs, group_cells
+    from experiments.tables import main_table
 
     make = rebrac.make_algorithm
 

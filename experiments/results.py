@@ -1,12 +1,15 @@
 """Finished run folders grouped into the cells of a results table, with the checks that keep a cell honest.
 
-A cell is one (algorithm, MoReBRAC variant, dataset). Everything is read from the run folders
-(`offrl/run_dir.py`): the algorithm and the variant from `config.yaml`, the final scores from
-`final_scores.json`, the learning curves from `metrics.jsonl`; run names are never parsed.
+A cell is one (algorithm, variant, dataset). Everything is read from the run folders (`offrl/run_dir.py`): the
+algorithm from `run.json` (for folders written before it, from the sections of `config.yaml`:
+`experiments.registry.by_sections`), the variant (the algorithm's ablation flags that are off, as the registry
+lists them) and the dataset from `config.yaml`, the final scores from `final_scores.json`, the learning curves from
+`metrics.jsonl`; run names are never parsed.
 
 Pooling rule: several run folders may fill one cell (seeds split over runs or machines); their seeds are pooled
 when the runs agree on every resolved config field except `POOL_IGNORES` (seeds and bookkeeping) and no seed
-appears twice; the cell's mean and std (ddof 0, as final_scores.json) are then over all pooled seeds. Otherwise the cell is refused with an error that names the runs: first for different datasets
+appears twice; the cell's mean and std (ddof 0, as final_scores.json) are then over all pooled seeds. Otherwise
+the cell is refused with an error that names the runs: first for different datasets
 (`dataset` or `dataset_path` differ as written), then for different update counts (`num_epochs` x
 `updates_per_epoch`, or the updates of the final evaluation), then for any other setting.
 
@@ -17,6 +20,7 @@ and the tables name it (`Cell.describe`, the tables' notes). Its time limit itse
 
 from __future__ import annotations
 
+import functools
 import json
 import os
 import re
@@ -26,25 +30,12 @@ from pathlib import Path
 import numpy as np
 import yaml
 
+from experiments import registry
 from offrl.config import dataset_name
 from offrl.envs import DATASET_TYPES, ENV_SPECS, parse_dataset_name
 from offrl.plotting import eval_curve
+from offrl.run_dir import RunDirError, folder_algorithm
 
-# Algorithm names as the run folders know them (their config section) -> display names, in the paper's order.
-ALGORITHMS = {"td3_bc": "TD3+BC", "iql": "IQL", "more": "MORE", "sac_rnd": "SAC-RND", "rebrac": "ReBRAC",
-              "morebrac": "MoReBRAC"}
-# A config holds its algorithm's section and the sections it reuses (MoReBRAC's holds ReBRAC's): the first of
-# these present names the algorithm.
-SPECIFICITY = ("morebrac", "more", "sac_rnd", "iql", "td3_bc", "rebrac")
-# MoReBRAC's ablation switches (MoReBRACParams): flag -> (run-name slug, display name).
-ABLATION_FLAGS = {
-    "use_vae": ("no_vae", "w/o VAE"),
-    "use_mc_dropout": ("no_mc_dropout", "w/o MC dropout"),
-    "use_sensitivity": ("no_sensitivity", "w/o sensitivity"),
-    "use_reward_penalty": ("no_reward_penalty", "w/o reward penalty"),
-    "use_prb": ("no_prb", "w/o PRB"),
-    "hybrid_sampling": ("no_hybrid_sampling", "w/o hybrid sampling"),
-}
 # Config fields that may differ between runs pooled into one cell: seeds and where / how the run was recorded.
 POOL_IGNORES = {"seed", "num_seeds", "output_dir", "run_name", "wandb_mode", "wandb_project", "resume",
                 "scan_unroll", "num_devices", "time_limit_minutes", "world_model.cache_dir"}
@@ -100,6 +91,18 @@ def row_order(row: tuple[str, str, str]) -> tuple:
     return types.index(kind), envs.index(env) if env in envs else len(envs), name
 
 
+def variant_labels(algorithm: str, variant: tuple[str, ...]) -> list[str]:
+    """The registry's labels of the flags off in `variant` ("w/o VAE")."""
+    labels = {a.field: a.label for a in registry.ablations(algorithm)}
+    return [labels.get(field, f"{field}=false") for field in variant]
+
+
+def variant_order(algorithm: str, variant: tuple[str, ...]) -> tuple:
+    """Sort key of variants: the full algorithm first, then by the number of flags off, then the registry's order."""
+    fields = [a.field for a in registry.ablations(algorithm)]
+    return len(variant), [fields.index(f) if f in fields else len(fields) for f in variant]
+
+
 @dataclass
 class Run:
     """One finished run folder."""
@@ -114,25 +117,29 @@ class Run:
         config = yaml.safe_load((path / "config.yaml").read_text()) or {}
         return cls(path, config, json.loads((path / "final_scores.json").read_text()))
 
-    @property
+    @functools.cached_property
     def algorithm(self) -> str:
-        meta = self.path / "run.json"  # written by offrl.run_dir; older folders are read by their sections
-        if meta.is_file():
-            name = json.loads(meta.read_text()).get("algorithm")
-            if name:
-                return name
-        for name in SPECIFICITY:
-            if isinstance(self.config.get(name), dict):
-                return name
-        raise TableError(f"{self.path}: config.yaml has no algorithm section (one of {list(SPECIFICITY)})")
+        """run.json's algorithm; for a folder written before run.json, the registered algorithm its config.yaml's
+        sections belong to."""
+        try:
+            name = folder_algorithm(self.path)
+        except RunDirError as error:
+            raise TableError(str(error)) from None
+        if name:
+            return name
+        sections = [k for k, v in self.config.items() if isinstance(v, dict)]
+        name = registry.by_sections(sections)
+        if not name:
+            raise TableError(f"{self.path}: no run.json, and config.yaml's sections {sorted(sections)} are those of "
+                             f"no algorithm in experiments/registry.py")
+        return name
 
     @property
     def variant(self) -> tuple[str, ...]:
-        """MoReBRAC's ablation flags that are off, in ABLATION_FLAGS order; () for full MoReBRAC and others."""
-        if self.algorithm != "morebrac":
-            return ()
-        section = self.config["morebrac"]
-        return tuple(flag for flag in ABLATION_FLAGS if not section.get(flag, True))
+        """The algorithm's ablation flags (dotted fields) that are off, in the registry's order; () for the full
+        algorithm. A flag the config does not hold counts as on (a folder written before the flag existed)."""
+        flat = flatten_config(self.config)
+        return tuple(a.field for a in registry.ablations(self.algorithm) if not flat.get(a.field, True))
 
     @property
     def row(self) -> tuple[str, str, str]:
@@ -200,8 +207,8 @@ class Cell:
 
     @property
     def label(self) -> str:
-        variant = "".join(f", {ABLATION_FLAGS[f][1]}" for f in self.variant)
-        return f"{self.row[0]} / {ALGORITHMS.get(self.algorithm, self.algorithm)}{variant}"
+        variant = "".join(f", {label}" for label in variant_labels(self.algorithm, self.variant))
+        return f"{self.row[0]} / {registry.display(self.algorithm)}{variant}"
 
     @property
     def scores(self) -> np.ndarray:

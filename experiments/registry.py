@@ -1,0 +1,95 @@
+"""The algorithms the lab knows: one entry each, in the paper's column order. Adding an algorithm to the tables
+and the planner is adding its entry here (and its script in `algorithms/`); nothing below the lab changes.
+
+An entry names the algorithm as its run folders record it (run.json, the config class's `algorithm`), the name
+the tables show, the script that trains it, its config class ("module:Class", imported only when asked for), the
+config sections that class reads (its own and those it reuses: MoReBRAC's config holds ReBRAC's section), and its
+ablation flags: boolean config fields, dotted, that a variant sets to false.
+"""
+
+from __future__ import annotations
+
+import importlib
+from dataclasses import dataclass
+
+
+class UnknownAlgorithm(ValueError):
+    """A name that no entry of the registry has."""
+
+
+@dataclass(frozen=True)
+class Ablation:
+    field: str  # a boolean field of the algorithm's config, dotted ("morebrac.use_vae"); the variant sets it false
+    slug: str  # how a planned run is named: <algorithm>-<slug>-<dataset>
+    label: str  # how the tables name the variant
+
+
+@dataclass(frozen=True)
+class Algorithm:
+    name: str  # as run.json and the config class's `algorithm` ClassVar spell it
+    display: str  # column and legend name
+    script: str  # the training script, relative to the repository root
+    config: str  # its config class, "module:Class"
+    sections: tuple[str, ...]  # the config sections it reads (the dataclass fields of its config class)
+    ablations: tuple[Ablation, ...] = ()
+
+    def config_class(self) -> type:
+        """The config class, imported now (importing it imports the algorithm and JAX)."""
+        module, _, name = self.config.partition(":")
+        return getattr(importlib.import_module(module), name)
+
+
+_MOREBRAC_ABLATIONS = (
+    Ablation("morebrac.use_vae", "no_vae", "w/o VAE"),
+    Ablation("morebrac.use_mc_dropout", "no_mc_dropout", "w/o MC dropout"),
+    Ablation("morebrac.use_sensitivity", "no_sensitivity", "w/o sensitivity"),
+    Ablation("morebrac.use_reward_penalty", "no_reward_penalty", "w/o reward penalty"),
+    Ablation("morebrac.use_prb", "no_prb", "w/o PRB"),
+    Ablation("morebrac.hybrid_sampling", "no_hybrid_sampling", "w/o hybrid sampling"),
+)
+
+ALGORITHMS: tuple[Algorithm, ...] = (
+    Algorithm("td3_bc", "TD3+BC", "algorithms/td3_bc.py", "algorithms.td3_bc:TD3BCConfig", ("td3_bc",)),
+    Algorithm("iql", "IQL", "algorithms/iql.py", "algorithms.iql:IQLConfig", ("iql",)),
+    Algorithm("more", "MORE", "algorithms/more.py", "algorithms.more:MOREConfig", ("td3_bc", "more", "world_model")),
+    Algorithm("sac_rnd", "SAC-RND", "algorithms/sac_rnd.py", "algorithms.sac_rnd:SACRNDConfig", ("sac_rnd",)),
+    Algorithm("rebrac", "ReBRAC", "algorithms/rebrac.py", "algorithms.rebrac:ReBRACConfig", ("rebrac",)),
+    Algorithm("morebrac", "MoReBRAC", "algorithms/morebrac.py", "algorithms.morebrac:MoReBRACConfig",
+              ("rebrac", "morebrac", "world_model"), _MOREBRAC_ABLATIONS),
+)
+NAMES: tuple[str, ...] = tuple(a.name for a in ALGORITHMS)
+_BY_NAME = {a.name: a for a in ALGORITHMS}
+
+
+def get(name: str) -> Algorithm:
+    try:
+        return _BY_NAME[name]
+    except KeyError:
+        known = ", ".join(NAMES)
+        raise UnknownAlgorithm(f"no algorithm {name!r} in experiments/registry.py (known: {known})") from None
+
+
+def display(name: str) -> str:
+    """The display name of a registered algorithm; an unknown name as it is."""
+    return _BY_NAME[name].display if name in _BY_NAME else name
+
+
+def ablations(name: str) -> tuple[Ablation, ...]:
+    """The ablation flags of a registered algorithm; () for others."""
+    return _BY_NAME[name].ablations if name in _BY_NAME else ()
+
+
+def order(name: str) -> int:
+    """Position in the paper's column order; unregistered names after every registered one."""
+    return NAMES.index(name) if name in _BY_NAME else len(NAMES)
+
+
+def by_sections(sections) -> str:
+    """The algorithm of a config that holds `sections`, for run folders written before run.json recorded it: the
+    registered algorithm whose sections are all there, the one with the most of them (a MoReBRAC config holds
+    ReBRAC's section too); '' when none fits or two fit equally."""
+    held = set(sections)
+    fits = sorted((a for a in ALGORITHMS if set(a.sections) <= held), key=lambda a: -len(a.sections))
+    if not fits or (len(fits) > 1 and len(fits[0].sections) == len(fits[1].sections)):
+        return ""
+    return fits[0].name

@@ -1,0 +1,369 @@
+"""The paper's tables and learning curves from run folders, and the command line of the lab.
+
+    python -m experiments.tables plan --num_seeds 5 [--ablation] [--run [--jobs N]]  # the commands (or run them)
+    python -m experiments.tables main runs/ --out docs/results                      # main.md, main.csv
+    python -m experiments.tables ablation runs/ --out docs/results                  # ablation.md, ablation.csv
+    python -m experiments.tables curves runs/ --out docs/results                    # curves_<dataset type>.png
+
+`plan` (`experiments/runner.py`) skips finished runs and continues started ones with `--resume`, runs the time
+limit stopped included. `make table` runs the last three. The algorithms, their column names, scripts and
+ablation flags come from `experiments/registry.py`. Scores are the final D4RL normalised scores (x 100) of
+final_scores.json; curves come from metrics.jsonl's evaluations. How runs become cells, which runs may be pooled
+over seeds and which are refused: `experiments/results.py`. Every builder prints the run folders behind each cell.
+
+Main table: rows are datasets grouped by type (random, medium, medium-replay, medium-expert, expert, full-replay),
+each group followed by its average, then the average over all D4RL rows; datasets that are not D4RL names go last
+(type "other") and into no average. An average is shown only for an algorithm that has every row it averages.
+Cells are mean +/- std over seeds; per row the best is bold and the second underlined, compared at the printed
+precision (ties share the mark). Only full algorithms go into the main table; the ablation variants of an
+algorithm (told apart by config.yaml's values of its ablation flags) go into its ablation table, as mean over
+seeds and % change against the full algorithm on the same dataset; its average row is the mean over datasets and
+the % change of that mean.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import sys
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from experiments import registry
+from experiments.results import (
+    Cell,
+    TableError,
+    find_runs,
+    group_cells,
+    row_order,
+    variant_labels,
+    variant_order,
+)
+from experiments.runner import plan_main
+from offrl.envs import DATASET_TYPES
+
+DASH = "–"
+
+
+# tables
+def ordered_algorithms(cells: dict[tuple, Cell], chosen: Sequence[str] | None) -> list[str]:
+    present = {alg for alg, _, _ in cells}
+    if chosen:
+        unknown = sorted(set(chosen) - present)
+        if unknown:
+            raise TableError(f"no runs of {unknown} (present: {sorted(present)})")
+        return list(chosen)
+    return sorted(present, key=lambda alg: (registry.order(alg), alg))  # the registry's order, then others
+
+
+def rank_marks(values: dict[str, float | None], decimals: int) -> dict[str, str]:
+    """'best' / 'second' per column of one row, compared at the printed precision; ties share the mark."""
+    levels = sorted({round(v, decimals) for v in values.values() if v is not None}, reverse=True)
+    marks = dict(zip(levels, ("best", "second")))
+    return {k: marks.get(round(v, decimals), "") for k, v in values.items() if v is not None}
+
+
+def mark(text: str, how: str) -> str:
+    return {"best": f"**{text}**", "second": f"<u>{text}</u>"}.get(how, text)
+
+
+def _time_limited(cells: list[Cell]) -> str:
+    """A sentence naming the cells whose runs stopped at the time limit ('' when none did)."""
+    stopped = sorted(c.label for c in cells if c.stopped_at_time_limit)
+    return (f" Stopped at the time limit before their configured updates, so shown at the updates they reached: "
+            f"{'; '.join(stopped)}." if stopped else "")
+
+
+def _average(cells: list[Cell | None]) -> float | None:
+    return None if not cells or any(c is None for c in cells) else float(np.mean([c.mean for c in cells]))
+
+
+def _spread(cells: list[Cell]) -> str:
+    """'after N updates, k seeds' for the cells of a table, listing the cells that differ from the majority."""
+    parts = []
+    for what, value in (("updates", lambda c: c.updates), ("seeds", lambda c: len(c.seeds))):
+        counts: dict[int, list[Cell]] = {}
+        for cell in cells:
+            counts.setdefault(value(cell), []).append(cell)
+        common = max(counts, key=lambda v: len(counts[v]))
+        others = "; ".join(f"{c.label}: {v:,}" for v, cs in sorted(counts.items()) if v != common
+                           for c in sorted(cs, key=lambda c: c.label))
+        parts.append(f"{common:,} {what}" + (f" (except {others})" if others else ""))
+    return ", ".join(parts)
+
+
+@dataclass
+class Table:
+    header: list[str]
+    markdown: list[list[str]]
+    csv_header: list[str]
+    csv: list[list]
+    note: str
+    cells: list[Cell]  # the cells it shows
+
+    def to_markdown(self) -> str:
+        lines = ["| " + " | ".join(self.header) + " |", "|:--" + "|--:" * (len(self.header) - 1) + "|"]
+        lines += ["| " + " | ".join(row) + " |" for row in self.markdown]
+        return "\n".join(lines) + "\n\n" + self.note + "\n"
+
+    def write(self, out: Path, stem: str) -> list[Path]:
+        out.mkdir(parents=True, exist_ok=True)
+        md, table = out / f"{stem}.md", out / f"{stem}.csv"
+        md.write_text(self.to_markdown())
+        with open(table, "w", newline="") as f:
+            writer = csv.writer(f)
+            writer.writerow(self.csv_header)
+            writer.writerows(self.csv)
+        return [md, table]
+
+
+def _num(value: float | None, decimals: int = 4):
+    return "" if value is None else round(value, decimals)
+
+
+def main_table(cells: dict[tuple, Cell], algorithms: Sequence[str] | None = None, decimals: int = 1) -> Table:
+    """The paper's main table from cells of full algorithms (variant ())."""
+    cells = {k: c for k, c in cells.items() if not k[1]}
+    if not cells:
+        raise TableError("no runs for the main table")
+    algs = ordered_algorithms(cells, algorithms)
+    rows = sorted({row for _, _, row in cells}, key=row_order)
+    get = lambda alg, row: cells.get((alg, (), row))
+    fmt = f"{{:.{decimals}f}}"
+    md, table = [], []
+
+    def add(label: str, kind: str, name: str, by_alg: dict[str, Cell | None], means: dict[str, float | None]):
+        marks = rank_marks(means, decimals)
+        texts = []
+        for alg in algs:
+            cell, value = by_alg.get(alg), means[alg]
+            text = DASH if value is None else fmt.format(value)
+            if cell is not None:
+                text += " ± " + fmt.format(cell.std)
+            texts.append(mark(text, marks.get(alg, "")))
+        md.append([label, *texts])
+        row = [kind, name]
+        for alg in algs:
+            cell = by_alg.get(alg)
+            row += [_num(means[alg]), _num(cell.std) if cell else "", len(cell.seeds) if cell else ""]
+        table.append(row)
+
+    for kind in (*DATASET_TYPES, "other"):
+        group = [row for row in rows if row[1] == kind]
+        for row in group:
+            by_alg = {alg: get(alg, row) for alg in algs}
+            add(row[0], kind, row[0], by_alg, {a: c.mean if c else None for a, c in by_alg.items()})
+        if group and kind != "other":
+            add(f"*{kind} average*", kind, "average", {},
+                {alg: _average([get(alg, row) for row in group]) for alg in algs})
+    d4rl = [row for row in rows if row[1] != "other"]
+    if d4rl and len({row[1] for row in d4rl}) > 1:
+        add("*total average*", "all", "average", {}, {alg: _average([get(alg, row) for row in d4rl]) for alg in algs})
+    header = ["Dataset", *(registry.display(a) for a in algs)]
+    csv_header = ["type", "dataset"] + [f"{registry.display(a)} {x}" for a in algs for x in ("mean", "std", "seeds")]
+    note = (f"Final D4RL normalised score after {_spread(list(cells.values()))}: mean ± std over seeds. "
+            f"Per row, **bold** is the best and <u>underlined</u> the second; {DASH}: no run (an average needs "
+            f"every dataset it averages).{_time_limited(list(cells.values()))}")
+    return Table(header, md, csv_header, table, note, [c for c in cells.values() if c.algorithm in algs])
+
+
+def variant_name(algorithm: str, variant: tuple[str, ...]) -> str:
+    return ", ".join(variant_labels(algorithm, variant)) if variant else "Full"
+
+
+def ablation_table(cells: dict[tuple, Cell], decimals: int = 1, algorithm: str | None = None) -> Table:
+    """An algorithm in full and its ablation variants: mean over seeds and % change against full on the same
+    dataset. `algorithm`: the one whose variants are shown; None: the one algorithm that has variants among
+    `cells` (more than one is an error asking to choose)."""
+    with_variants = sorted({alg for alg, variant, _ in cells if variant}, key=lambda a: (registry.order(a), a))
+    if algorithm is None:
+        if not with_variants:
+            raise TableError("no runs with an ablation flag off (an algorithm's ablation flags: "
+                             "experiments/registry.py)")
+        if len(with_variants) > 1:
+            raise TableError(f"ablation variants of several algorithms ({', '.join(with_variants)}); choose one "
+                             f"with --algorithm")
+        (algorithm,) = with_variants
+    ablated = {row for alg, variant, row in cells if alg == algorithm and variant}
+    if not ablated:
+        raise TableError(f"no {registry.display(algorithm)} runs with an ablation flag off")
+    cells = {k: c for k, c in cells.items() if k[0] == algorithm and k[2] in ablated}
+    variants = sorted({v for _, v, _ in cells} | {()}, key=lambda v: variant_order(algorithm, v))
+    rows = sorted(ablated, key=row_order)
+    name = registry.display(algorithm)
+    fmt = f"{{:.{decimals}f}}"
+    md, table = [], []
+
+    def add(label: str, name: str, means: dict[tuple, float | None], seeds: dict[tuple, int | str]):
+        full = means.get(())
+        texts, row = [], [name]
+        for v in variants:
+            value = means[v]
+            change = None if value is None or full is None or v == () or full == 0 else 100 * (value - full) / abs(full)
+            text = DASH if value is None else fmt.format(value)
+            texts.append(text + ("" if change is None else f" ({change:+.1f}%)"))
+            row += [_num(value), _num(change, 2), seeds[v]]
+        md.append([label, *texts])
+        table.append(row)
+
+    for row in rows:
+        found = {v: cells.get((algorithm, v, row)) for v in variants}
+        add(row[0], row[0], {v: c.mean if c else None for v, c in found.items()},
+            {v: len(c.seeds) if c else "" for v, c in found.items()})
+    if len(rows) > 1:
+        add("*average*", "average", {v: _average([cells.get((algorithm, v, row)) for row in rows])
+                                     for v in variants}, {v: "" for v in variants})
+    header = ["Dataset", *(variant_name(algorithm, v) for v in variants)]
+    csv_header = ["dataset"] + [f"{variant_name(algorithm, v)} {x}" for v in variants
+                                for x in ("mean", "change %", "seeds")]
+    note = (f"{name} ablations: final D4RL normalised score after {_spread(list(cells.values()))}, mean over "
+            f"seeds, and in brackets the change against full {name} on the same dataset, 100 (variant - full) / "
+            f"|full|. The average row compares the means over datasets; {DASH}: no run."
+            f"{_time_limited(list(cells.values()))}")
+    return Table(header, md, csv_header, table, note, list(cells.values()))
+
+
+# curves
+def plot_curves(cells: dict[tuple, Cell], out: Path, algorithms: Sequence[str] | None = None,
+                band: str = "std") -> tuple[list[Path], list[Cell]]:
+    """One PNG per dataset type, a panel per dataset, a line per algorithm: the mean over seeds of the
+    normalised score against updates, with a +/- std or min-max band over seeds. Returns the files and the
+    cells drawn."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.ticker import EngFormatter
+
+    cells = {k: c for k, c in cells.items() if not k[1]}
+    if not cells:
+        raise TableError("no runs for the curves")
+    algs = ordered_algorithms(cells, algorithms)
+    palette = plt.get_cmap("tab10").colors
+    colors = {alg: palette[i % len(palette)] for i, alg in
+              enumerate([*registry.NAMES, *(a for a in algs if a not in registry.NAMES)]) if alg in algs}
+    rows = sorted({row for alg, _, row in cells if alg in algs}, key=row_order)
+    out.mkdir(parents=True, exist_ok=True)
+    written, used = [], []
+    for kind in (*DATASET_TYPES, "other"):
+        group = [row for row in rows if row[1] == kind]
+        if not group:
+            continue
+        fig, axes = plt.subplots(1, len(group), figsize=(4.6 * len(group), 4.2), squeeze=False, layout="constrained")
+        for ax, row in zip(axes[0], group):
+            for alg in algs:
+                cell = cells.get((alg, (), row))
+                if cell is None:
+                    continue
+                updates, scores = cell.curve()
+                if not len(updates):
+                    continue
+                used.append(cell)
+                mean = scores.mean(1)
+                low, high = ((mean - scores.std(1), mean + scores.std(1)) if band == "std"
+                             else (scores.min(1), scores.max(1)))
+                ax.plot(updates, mean, color=colors[alg], label=registry.display(alg),
+                        marker="o" if len(updates) < 20 else None, markersize=3)
+                ax.fill_between(updates, low, high, color=colors[alg], alpha=0.2, linewidth=0)
+            ax.set_title(row[0])
+            ax.set_xlabel("gradient updates")
+            ax.xaxis.set_major_formatter(EngFormatter(sep=""))
+            ax.grid(alpha=0.3)
+        axes[0][0].set_ylabel("D4RL normalised score")
+        handles = {}
+        for ax in axes[0]:
+            handles.update(zip(*reversed(ax.get_legend_handles_labels())))
+        # at most 3 entries per panel's width in a row, so a one-panel figure's legend wraps instead of being cut
+        fig.legend(handles.values(), handles.keys(), loc="outside lower center", ncol=min(len(handles), 3 * len(group)),
+                   frameon=False)
+        spread = "mean ± std" if band == "std" else "mean, min-max"
+        fig.suptitle(f"{kind} datasets ({spread} over seeds)")
+        path = out / f"curves_{kind}.png"
+        fig.savefig(path, dpi=110)
+        plt.close(fig)
+        written.append(path)
+    return written, used
+
+
+# command line
+def load_cells(args, log: Callable = print) -> dict[tuple, Cell]:
+    runs = find_runs(args.runs, log)
+    if not runs:
+        raise TableError(f"no finished runs in {' '.join(map(str, args.runs))}")
+    return group_cells(runs, args.updates, log)
+
+
+def report(cells: list[Cell], what: str) -> None:
+    print(f"{what}: {len(cells)} cells")
+    key = lambda c: (row_order(c.row), registry.order(c.algorithm), c.algorithm, variant_order(c.algorithm, c.variant))
+    for cell in sorted(cells, key=key):
+        print("  " + cell.describe())
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    extra = argv[argv.index("--") + 1:] if "--" in argv else []
+    argv = argv[: argv.index("--")] if "--" in argv else argv
+    parser = argparse.ArgumentParser(prog="python -m experiments.tables", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = parser.add_subparsers(dest="command", required=True)
+    with_ablations = [a.name for a in registry.ALGORITHMS if a.ablations]
+    plan = sub.add_parser("plan", help="print (or --run) the training commands; arguments after -- are passed on")
+    plan.add_argument("--algorithms", nargs="+", default=list(registry.NAMES), choices=list(registry.NAMES),
+                      metavar="ALG", help=f"default: all of {' '.join(registry.NAMES)} (experiments/registry.py)")
+    plan.add_argument("--datasets", nargs="*", default=[],
+                      help="config names (hopper_medium) or files; default: every D4RL config in configs/")
+    plan.add_argument("--num_seeds", type=int, default=5, help="seeds vmapped in each run (default 5)")
+    plan.add_argument("--seed", type=int)
+    plan.add_argument("--num_epochs", type=int)
+    plan.add_argument("--updates_per_epoch", type=int)
+    plan.add_argument("--output_dir", default="runs")
+    plan.add_argument("--ablation", action="store_true",
+                      help=f"add each algorithm that has ablation flags ({', '.join(with_ablations)}), in full and "
+                           f"with each flag off")
+    plan.add_argument("--run", action="store_true", help="run the commands one after another (finished: skipped)")
+    plan.add_argument("--jobs", type=int, default=1,
+                      help="with --run: this many runs at a time, each logging to <output_dir>/<name>.log")
+    for name, help_ in (("main", "main table: main.md, main.csv"), ("ablation", "ablation.md, ablation.csv"),
+                        ("curves", "curves_<type>.png")):
+        p = sub.add_parser(name, help=help_)
+        p.add_argument("runs", nargs="+", help="run folders, or folders holding them (searched recursively)")
+        p.add_argument("--out", type=Path, default=Path("docs/results"))
+        p.add_argument("--updates", type=int, help="use only runs whose final evaluation was after N updates")
+        if name != "ablation":
+            p.add_argument("--algorithms", nargs="+", help="columns / lines and their order (default: all found)")
+        else:
+            p.add_argument("--algorithm", choices=with_ablations,
+                           help="whose variants (default: the one algorithm with variants among the runs)")
+        if name == "curves":
+            p.add_argument("--band", choices=("std", "minmax"), default="std")
+        else:
+            p.add_argument("--decimals", type=int, default=1)
+    args = parser.parse_args(argv)
+    if extra and args.command != "plan":
+        parser.error("arguments after -- are for plan only")
+    try:
+        if args.command == "plan":
+            return plan_main(args, extra)
+        cells = load_cells(args)
+        if args.command == "curves":
+            written, used = plot_curves(cells, args.out, args.algorithms, args.band)
+            report(used, "curves")
+        else:
+            table = (main_table(cells, args.algorithms, args.decimals) if args.command == "main"
+                     else ablation_table(cells, args.decimals, args.algorithm))
+            report(table.cells, args.command)
+            written = table.write(args.out, args.command)
+            print("\n" + table.to_markdown())
+    except TableError as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 2
+    print("wrote " + ", ".join(map(str, written)))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
