@@ -3,7 +3,8 @@
 Transitions are built the way D4RL's `qlearning_dataset` builds them: step i pairs with step i + 1, steps that end
 an episode by time limit (`timeouts`) are dropped because their successor belongs to the next episode, terminal
 steps are kept (their successor is masked by `done`), and the last row of the arrays is dropped as an episode
-boundary. ReBRAC's critic penalty also needs the dataset's next action, a'_i = a_{i+1}.
+boundary. Each transition also carries the dataset's next action, a'_i = a_{i+1}, for critics whose target
+penalises the policy's next action by its distance to a'.
 """
 
 from __future__ import annotations
@@ -254,7 +255,7 @@ def dataset_from_arrays(arrays: dict, spec: EnvSpec, source: str, returns: np.nd
 
 
 class StateNormalizer(NamedTuple):
-    """Per-dimension mean and std of the dataset's states (std + eps, as CORL's ReBRAC)."""
+    """Per-dimension mean and std of the dataset's states (std + eps, as CORL computes them)."""
 
     mean: np.ndarray
     std: np.ndarray
