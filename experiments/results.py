@@ -34,7 +34,6 @@ from experiments import registry
 from offrl.config import dataset_name
 from offrl.envs import DATASET_TYPES, ENV_SPECS, parse_dataset_name
 from offrl.plotting import eval_curve
-from offrl.run_dir import RunDirError, folder_algorithm
 
 # Config fields that may differ between runs pooled into one cell: seeds and where / how the run was recorded.
 POOL_IGNORES = {"seed", "num_seeds", "output_dir", "run_name", "wandb_mode", "wandb_project", "resume",
@@ -91,6 +90,18 @@ def row_order(row: tuple[str, str, str]) -> tuple:
     return types.index(kind), envs.index(env) if env in envs else len(envs), name
 
 
+def recorded_algorithm(folder: Path) -> str:
+    """The algorithm a run folder's run.json records (written by offrl.run_dir); '' for a folder without one. Read
+    here rather than through offrl.run_dir, which would import JAX into the table builder."""
+    meta = Path(folder) / "run.json"
+    if not meta.is_file():
+        return ""
+    try:
+        return str(json.loads(meta.read_text()).get("algorithm") or "")
+    except (json.JSONDecodeError, AttributeError) as error:
+        raise TableError(f"{meta}: not readable as a run's meta file ({error})") from None
+
+
 def variant_labels(algorithm: str, variant: tuple[str, ...]) -> list[str]:
     """The registry's labels of the flags off in `variant` ("w/o VAE")."""
     labels = {a.field: a.label for a in registry.ablations(algorithm)}
@@ -121,10 +132,7 @@ class Run:
     def algorithm(self) -> str:
         """run.json's algorithm; for a folder written before run.json, the registered algorithm its config.yaml's
         sections belong to."""
-        try:
-            name = folder_algorithm(self.path)
-        except RunDirError as error:
-            raise TableError(str(error)) from None
+        name = recorded_algorithm(self.path)
         if name:
             return name
         sections = [k for k, v in self.config.items() if isinstance(v, dict)]

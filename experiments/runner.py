@@ -24,8 +24,7 @@ from pathlib import Path
 import yaml
 
 from experiments import registry
-from experiments.results import TableError, dataset_row, flatten_config, row_order
-from offrl.run_dir import folder_algorithm
+from experiments.results import TableError, dataset_row, flatten_config, recorded_algorithm, row_order
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -66,7 +65,8 @@ class PlannedRun:
         flat = flatten_config(saved)
         wrong += [f"{key}={flat[key]!r} (planned {text})" for key, text in _overrides(self.extra)
                   if key in flat and not _same_value(flat[key], text)]
-        held = folder_algorithm(self.folder) or registry.by_sections(k for k, v in saved.items() if isinstance(v, dict))
+        sections = [k for k, v in saved.items() if isinstance(v, dict)]
+        held = recorded_algorithm(self.folder) or registry.by_sections(sections)
         if held != self.algorithm:
             wrong.append(f"a {held or 'unrecognised'} run (planned {self.algorithm})")
         else:

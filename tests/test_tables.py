@@ -357,3 +357,14 @@ def test_committed_run_folders_without_run_json_rebuild_their_tables(tmp_path):
         for suffix in (".md", ".csv"):
             with open(os.path.join(folder, command + suffix)) as committed:
                 assert (tmp_path / command / (command + suffix)).read_text() == committed.read()
+
+
+def test_the_table_builder_does_not_import_jax():
+    """Tables are made on any machine in a fraction of a second: the lab reads run folders without the runtime's
+    JAX-heavy modules (the registry imports an algorithm's config class only when asked)."""
+    import subprocess
+
+    code = "import sys, experiments.tables; sys.exit(', '.join(m for m in ('jax', 'flax') if m in sys.modules) or 0)"
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=False,
+                          cwd=os.path.join(os.path.dirname(__file__), os.pardir))
+    assert proc.returncode == 0, proc.stderr
