@@ -1,8 +1,8 @@
-"""Actor and critic networks shared by the TD3-family algorithms (ReBRAC, MoReBRAC, TD3+BC, MORE).
+"""Actor and critic networks of the TD3 family (deterministic actor, critic ensemble) and their learner state.
 
-Initialisation follows CORL's JAX ReBRAC: hidden kernels uniform in +-1/sqrt(fan_in) (PyTorch's default), hidden
+Initialisation follows CORL's JAX code: hidden kernels uniform in +-1/sqrt(fan_in) (PyTorch's default), hidden
 biases 0.1, output layers uniform in +-1e-3 (actor) or +-3e-3 (critic). `torch_init=True` gives PyTorch's
-`nn.Linear` default instead (kernel and bias uniform in +-1/sqrt(fan_in), every layer), as CORL's PyTorch TD3+BC.
+`nn.Linear` default instead (kernel and bias uniform in +-1/sqrt(fan_in), every layer), as CORL's PyTorch code.
 """
 
 from __future__ import annotations

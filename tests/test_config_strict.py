@@ -165,12 +165,12 @@ def test_bad_values_are_refused_when_the_config_is_loaded(reader, argv, message)
         load("--config", "configs/hopper_medium.yaml", *argv, reader=reader)
 
 
-def test_every_shipped_config_passes_the_checks():
+def test_every_shipped_config_passes_the_checks(tmp_path):
     import glob
 
     for path in sorted(glob.glob("configs/*.yaml")):
-        for reader in READERS:
-            load("--config", path, reader=reader)
+        for reader in READERS:  # output_dir: a runs/demo left by `make demo` must not decide this test
+            load("--config", path, "--output_dir", str(tmp_path), reader=reader)
 
 
 def test_a_bad_threshold_stops_morebrac_before_stage_1(monkeypatch, hopper_random_file):

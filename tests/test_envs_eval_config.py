@@ -61,7 +61,7 @@ def test_evaluation_normalises_observations():
     assert Evaluator(spec, ac.actor.apply, shifted, 1, 1).returns(params)[0, 0] != plain[0, 0]
 
 
-def test_every_config_file_parses_and_sets_its_betas():
+def test_every_config_file_parses_and_sets_its_betas(tmp_path):
     files = sorted(glob.glob("configs/*_*.yaml"))
     assert len([f for f in files if "demo" not in f]) == 18
     from algorithms import iql, more, morebrac, sac_rnd, td3_bc
@@ -71,7 +71,8 @@ def test_every_config_file_parses_and_sets_its_betas():
                (more.MOREConfig, ("td3_bc", "more", "world_model"))]
     for path in files:
         for config_class, sections in readers:  # every algorithm reads its part of every file
-            config = load_config(config_class, sections, ["--config", path])
+            # output_dir: a runs/demo left by `make demo` must not decide this test
+            config = load_config(config_class, sections, ["--config", path, "--output_dir", str(tmp_path)])
             assert config.dataset or config.dataset_path
     hopper_me = "configs/hopper_medium_expert.yaml"
     assert load_config(iql.IQLConfig, "iql", ["--config", hopper_me]).iql.beta == 6.0
