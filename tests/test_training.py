@@ -21,6 +21,14 @@ def run(tmp_path, data_file, name, *extra):
                         *TINY, *extra])
 
 
+@pytest.fixture(scope="module")
+def full(tmp_path_factory, hopper_random_file):
+    """An uninterrupted TINY run (seeds 0 and 1, the defaults), shared by the tests that compare other runs with it
+    and only read its folder: its summary and its folder."""
+    out = tmp_path_factory.mktemp("full")
+    return run(out, hopper_random_file, "full"), out / "full"
+
+
 def test_smoke_run_writes_its_outputs(tmp_path, hopper_random_file):
     # ReBRAC trains on raw states by default (as CORL); normalised ones here, so the export carries a normaliser.
     summary = run(tmp_path, hopper_random_file, "smoke", "--normalize_states", "true")
@@ -41,8 +49,8 @@ def test_smoke_run_writes_its_outputs(tmp_path, hopper_random_file):
     assert actor.mean.shape == (11,) and not np.allclose(actor.std, 1)
 
 
-def test_resume_ends_where_an_uninterrupted_run_ends(tmp_path, hopper_random_file, monkeypatch):
-    full = run(tmp_path, hopper_random_file, "full")
+def test_resume_ends_where_an_uninterrupted_run_ends(tmp_path, hopper_random_file, monkeypatch, full):
+    full, full_folder = full
     calls = {"n": 0}
     original = Evaluator.__call__
 
@@ -60,9 +68,8 @@ def test_resume_ends_where_an_uninterrupted_run_ends(tmp_path, hopper_random_fil
     resumed = rebrac.main(["--resume", str(tmp_path / "cut")])
     assert resumed["normalized_score"]["per_seed"] == pytest.approx(full["normalized_score"]["per_seed"], rel=1e-6)
     epochs = [json.loads(line)["epoch"] for line in (tmp_path / "cut" / "metrics.jsonl").read_text().splitlines()]
-    assert epochs == [json.loads(line)["epoch"]
-                      for line in (tmp_path / "full" / "metrics.jsonl").read_text().splitlines()]
-    a = np.load(tmp_path / "full" / "actor_seed0.npz")
+    assert epochs == [json.loads(line)["epoch"] for line in (full_folder / "metrics.jsonl").read_text().splitlines()]
+    a = np.load(full_folder / "actor_seed0.npz")
     b = np.load(tmp_path / "cut" / "actor_seed0.npz")
     for key in a:
         np.testing.assert_allclose(a[key], b[key], rtol=1e-6, atol=1e-7)
@@ -170,13 +177,14 @@ def test_time_limit_stops_the_run_and_resume_continues_it(tmp_path, hopper_rando
     assert cell.updates == 24 and not cell.stopped_at_time_limit
 
 
-def test_a_single_seed_run_trains_what_that_seed_trains_beside_others(tmp_path, hopper_random_file):
+def test_a_single_seed_run_trains_what_that_seed_trains_beside_others(tmp_path, hopper_random_file, full):
     """`--num_seeds 1 --seed 1` is seed 1 of `--num_seeds 2 --seed 0`, bit for bit: actors and scores. (A lone seed
-    used to run unbatched, and XLA rounds a batch of one differently: the two drifted apart over training.)"""
-    pair = run(tmp_path, hopper_random_file, "pair", "--num_seeds", "2", "--seed", "0")
+    used to run unbatched, and XLA rounds a batch of one differently: the two drifted apart over training.) The pair
+    is the shared uninterrupted run: TINY's defaults are `--num_seeds 2 --seed 0`."""
+    pair, pair_folder = full
     alone = run(tmp_path, hopper_random_file, "alone", "--num_seeds", "1", "--seed", "1")
     assert alone["seeds"] == [1]
-    a, b = np.load(tmp_path / "pair" / "actor_seed1.npz"), np.load(tmp_path / "alone" / "actor_seed1.npz")
+    a, b = np.load(pair_folder / "actor_seed1.npz"), np.load(tmp_path / "alone" / "actor_seed1.npz")
     assert sorted(a) == sorted(b)
     for key in a:
         np.testing.assert_array_equal(a[key], b[key], err_msg=key)
