@@ -13,43 +13,9 @@ _COMPILATION_CACHE = None
 if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
     _COMPILATION_CACHE = os.environ["JAX_COMPILATION_CACHE_DIR"] = tempfile.mkdtemp(prefix="offrl-tests-jax-cache-")
 
-import h5py
-import numpy as np
 import pytest
 
 from offrl.collect import collect
-
-
-def write_d4rl(path, **arrays):
-    """An hdf5 file with the given top-level arrays (and nothing else)."""
-    with h5py.File(path, "w") as f:
-        for key, value in arrays.items():
-            f.create_dataset(key, data=value)
-    return str(path)
-
-
-def hopper_arrays(n: int, dtype=np.float32, seed: int = 0) -> dict:
-    rng = np.random.default_rng(seed)
-    return {
-        "observations": rng.standard_normal((n, 11)).astype(dtype),
-        "actions": rng.uniform(-1, 1, (n, 3)).astype(dtype),
-        "rewards": rng.standard_normal(n).astype(dtype),
-        "terminals": np.zeros(n, bool),
-        "timeouts": np.zeros(n, bool),
-    }
-
-
-def random_transitions(n: int, obs_dim: int, act_dim: int, seed: int = 0):
-    """A fixed batch of random transitions (about 30 % terminal) for loss tests against hand computations."""
-    from offrl.datasets import Transitions
-
-    rng = np.random.default_rng(seed)
-    return Transitions(rng.standard_normal((n, obs_dim)).astype(np.float32),
-                       rng.uniform(-1, 1, (n, act_dim)).astype(np.float32),
-                       rng.standard_normal(n).astype(np.float32),
-                       rng.standard_normal((n, obs_dim)).astype(np.float32),
-                       rng.uniform(-1, 1, (n, act_dim)).astype(np.float32),
-                       (rng.random(n) < 0.3).astype(np.float32))
 
 
 @pytest.fixture(scope="session")

@@ -12,7 +12,7 @@ from offrl.datasets import (
     load_dataset,
     qlearning_transitions,
 )
-from tests.conftest import hopper_arrays, write_d4rl
+from tests.reference import hopper_arrays, write_d4rl
 
 
 def test_timeouts_dropped_terminals_kept_and_array_end_is_a_boundary(tmp_path):

@@ -12,30 +12,14 @@ from algorithms import iql
 from algorithms.iql import IQL, IQLParams, advantage_weights, expectile_loss, reward_scale
 from offrl.datasets import load_dataset
 from offrl.policies import load_policy
-from tests.conftest import hopper_arrays, random_transitions, write_d4rl
+from tests.reference import hopper_arrays, np_critics, np_mlp, random_transitions, write_d4rl
 
 OBS, ACT = 3, 2
 P = IQLParams(hidden_dim=8, batch_size=16, gamma=0.9, iql_tau=0.8, beta=2.0, max_weight=5.0)
 
 
-def np_mlp(mlp, x):
-    """numpy forward pass of offrl.networks.MLP (torch_init, no LayerNorm) from its parameter dict."""
-    n = len(mlp)
-    for i in range(n):
-        x = x @ np.asarray(mlp[f"Dense_{i}"]["kernel"], np.float64) + np.asarray(mlp[f"Dense_{i}"]["bias"])
-        if i < n - 1:
-            x = np.maximum(x, 0)
-    return x
-
-
 def np_value(params, obs):
     return np_mlp(params["params"]["MLP_0"], obs)[:, 0]
-
-
-def np_critics(params, obs, act):
-    mlp = params["params"]["VmapCritic_0"]["MLP_0"]
-    x = np.concatenate([obs, act], -1)
-    return np.stack([np_mlp(jax.tree.map(lambda a, i=i: a[i], mlp), x)[:, 0] for i in range(2)])
 
 
 def np_actor_mean(params, obs):
@@ -84,7 +68,7 @@ def test_advantage_weights_are_clipped_and_constant():
 def test_value_and_critic_losses_by_hand(gaussian):
     model, state, _ = gaussian
     b = fixed_batch()
-    target_q = np_critics(state.critic.target_params, b.observations, b.actions).min(0)
+    target_q = np_critics(state.critic.target_params, b.observations, b.actions, False).min(0)
     v = np_value(state.value.params, b.observations)
     loss, (advantage, info) = model.value_loss(state.value.params, b, jnp.asarray(target_q, jnp.float32))
     u = target_q - v
@@ -94,7 +78,7 @@ def test_value_and_critic_losses_by_hand(gaussian):
 
     next_v = np_value(state.value.params, b.next_observations)
     target = b.rewards + 0.9 * (1 - b.dones) * next_v
-    q = np_critics(state.critic.params, b.observations, b.actions)
+    q = np_critics(state.critic.params, b.observations, b.actions, False)
     loss, info = model.critic_loss(state.critic.params, b, jnp.asarray(next_v, jnp.float32))
     np.testing.assert_allclose(loss, (((q - target) ** 2).mean(1)).mean(), rtol=1e-4)
     np.testing.assert_allclose(info["q_mean"], q.mean(), rtol=1e-4, atol=1e-6)
@@ -134,7 +118,7 @@ def test_one_update_reads_the_starting_networks_then_moves_the_q_target(gaussian
     model, state, update = gaussian
     b = fixed_batch(seed=2)
     new, info = update(state, b)
-    target_q = jnp.asarray(np_critics(state.critic.target_params, b.observations, b.actions).min(0), jnp.float32)
+    target_q = jnp.asarray(np_critics(state.critic.target_params, b.observations, b.actions, False).min(0), jnp.float32)
     old_v = np_value(state.value.params, b.observations)
     next_v = jnp.asarray(np_value(state.value.params, b.next_observations), jnp.float32)
     weights = jnp.asarray(np.minimum(np.exp(2.0 * (np.asarray(target_q) - old_v)), 5.0), jnp.float32)
@@ -188,7 +172,7 @@ def test_the_update_uses_the_scheduled_rate(gaussian):
         opt_state=(adam._replace(count=jnp.asarray(k, jnp.int32)), sched._replace(count=jnp.asarray(k, jnp.int32)))))
     b = fixed_batch(seed=4)
     new, _ = update(state, b)
-    target_q = np_critics(state.critic.target_params, b.observations, b.actions).min(0)
+    target_q = np_critics(state.critic.target_params, b.observations, b.actions, False).min(0)
     weights = np.minimum(np.exp(2.0 * (target_q - np_value(state.value.params, b.observations))), 5.0)
     g = jax.grad(lambda p: model.actor_loss(p, b, jnp.asarray(weights, jnp.float32))[0])(state.actor.params)
     g = np.asarray(g["params"]["log_std"], np.float64)

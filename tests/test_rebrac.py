@@ -7,34 +7,14 @@ import pytest
 
 from algorithms.rebrac import ActorCritic, ReBRACConfig, ReBRACParams, make_algorithm, make_epoch
 from offrl.seeds import seed_keys
-from tests.conftest import random_transitions
+from tests.reference import np_critics, np_mlp, random_transitions, tree_equal
 
 OBS, ACT = 3, 2
 P = ReBRACParams(hidden_dim=8, num_layers=2, batch_size=16, actor_bc_coef=0.3, critic_bc_coef=0.7, gamma=0.9)
 
 
-def np_mlp(mlp, x, layer_norm):
-    """numpy forward pass of offrl.networks.MLP from its parameter dict."""
-    n = len([k for k in mlp if k.startswith("Dense")])
-    for i in range(n):
-        x = x @ np.asarray(mlp[f"Dense_{i}"]["kernel"], np.float64) + np.asarray(mlp[f"Dense_{i}"]["bias"])
-        if i < n - 1:
-            x = np.maximum(x, 0)
-            if layer_norm:
-                mean, var = x.mean(-1, keepdims=True), x.var(-1, keepdims=True)
-                ln = mlp[f"LayerNorm_{i}"]
-                x = (x - mean) / np.sqrt(var + 1e-6) * np.asarray(ln["scale"]) + np.asarray(ln["bias"])
-    return x
-
-
 def np_actor(params, obs):
     return np.tanh(np_mlp(params["params"]["MLP_0"], obs, False))
-
-
-def np_critics(params, obs, act):
-    mlp = params["params"]["VmapCritic_0"]["MLP_0"]
-    x = np.concatenate([obs, act], -1)
-    return np.stack([np_mlp(jax.tree.map(lambda a, i=i: a[i], mlp), x, True)[:, 0] for i in range(2)])
 
 
 def fixed_batch(n=16, seed=0):
@@ -70,13 +50,13 @@ def test_critic_target_and_loss_by_hand(setup):
     target = np.asarray(ac.critic_target(state, b, key))
     noise = np.clip(0.2 * np.asarray(jax.random.normal(key, (16, ACT))), -0.5, 0.5)
     next_a = np.clip(np_actor(state.actor.target_params, b.next_observations) + noise, -1, 1)
-    next_q = np_critics(state.critic.target_params, b.next_observations, next_a).min(0)
+    next_q = np_critics(state.critic.target_params, b.next_observations, next_a, True).min(0)
     penalty = ((next_a - b.next_actions) ** 2).sum(-1)
     expected = b.rewards + 0.9 * (1 - b.dones) * (next_q - 0.7 * penalty)
     np.testing.assert_allclose(target, expected, rtol=1e-4, atol=1e-5)
 
     loss, info = ac.critic_loss(state.critic.params, b, jnp.asarray(expected, jnp.float32))
-    q = np_critics(state.critic.params, b.observations, b.actions)
+    q = np_critics(state.critic.params, b.observations, b.actions, True)
     np.testing.assert_allclose(loss, ((q - expected) ** 2).mean(1).sum(), rtol=1e-4)
     np.testing.assert_allclose(info["q_mean"], q.mean(), rtol=1e-4, atol=1e-6)
 
@@ -87,7 +67,7 @@ def test_actor_loss_by_hand(setup, normalize_q):
     ac = ActorCritic.create(ReBRACParams(**{**P.__dict__, "normalize_q": normalize_q}), ACT)
     loss, info = ac.actor_loss(state.actor.params, state.critic.params, b)
     pi = np_actor(state.actor.params, b.observations)
-    q = np_critics(state.critic.params, b.observations, pi).min(0)
+    q = np_critics(state.critic.params, b.observations, pi, True).min(0)
     lmbda = 1 / np.abs(q).mean() if normalize_q else 1.0
     expected = np.mean(0.3 * ((pi - b.actions) ** 2).sum(-1) - lmbda * q)
     np.testing.assert_allclose(loss, expected, rtol=1e-4)
@@ -108,10 +88,6 @@ def test_lambda_is_not_differentiated(setup):
 
     expected = jax.grad(fixed_lambda_loss)(state.actor.params)
     jax.tree.map(lambda g, e: np.testing.assert_allclose(g, e, rtol=1e-4, atol=1e-7), grads, expected)
-
-
-def tree_equal(a, b):
-    return all(jax.tree.leaves(jax.tree.map(lambda x, y: bool(jnp.array_equal(x, y)), a, b)))
 
 
 def test_update_schedule_actor_and_targets_every_second_update(setup):

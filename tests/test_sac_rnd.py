@@ -21,7 +21,7 @@ from algorithms.sac_rnd import (
 from offrl.config import load_config
 from offrl.networks import Learner, export_actor
 from offrl.policies import load_policy
-from tests.conftest import random_transitions
+from tests.reference import np_critics, random_transitions
 
 OBS, ACT, B = 3, 2, 16
 P = SACRNDParams(hidden_dim=8, num_layers=2, rnd_hidden_dim=8, rnd_embedding_dim=4, rnd_num_layers=2, batch_size=B,
@@ -58,22 +58,6 @@ def np_sample(params, obs, eps):
     actions = np.tanh(mean + np.exp(log_std) * eps)
     log_prob = -0.5 * eps**2 - log_std - 0.5 * np.log(2 * np.pi) - np.log(1.0 - actions**2)
     return actions, log_prob.sum(-1)
-
-
-def np_critics(params, obs, act):
-    """[num_critics, B] from offrl.networks.CriticEnsemble: Dense-ReLU-LayerNorm layers, linear output."""
-    mlp = params["params"]["VmapCritic_0"]["MLP_0"]
-    out = []
-    for c in range(mlp["Dense_0"]["kernel"].shape[0]):
-        x = np.concatenate([obs, act], -1)
-        n = len([k for k in mlp if k.startswith("Dense")])
-        for i in range(n - 1):
-            x = relu(x @ f64(mlp[f"Dense_{i}"]["kernel"][c]) + f64(mlp[f"Dense_{i}"]["bias"][c]))
-            ln = mlp[f"LayerNorm_{i}"]
-            x = (x - x.mean(-1, keepdims=True)) / np.sqrt(x.var(-1, keepdims=True) + 1e-6)
-            x = x * f64(ln["scale"][c]) + f64(ln["bias"][c])
-        out.append((x @ f64(mlp[f"Dense_{n - 1}"]["kernel"][c]) + f64(mlp[f"Dense_{n - 1}"]["bias"][c]))[:, 0])
-    return np.stack(out)
 
 
 def np_predictor(params, feature, context):
@@ -190,7 +174,7 @@ def test_actor_loss_by_hand(setup, computed):
     eps = f64(jax.random.normal(jax.random.PRNGKey(7), (B, ACT)))
     actions, log_prob = np_sample(state.actor.params, b.observations, eps)
     bonus = np_bonus(state.rnd, b.observations, actions)
-    q = np_critics(state.critic.params, b.observations, actions).min(0)
+    q = np_critics(state.critic.params, b.observations, actions, True).min(0)
     expected = np.mean(0.5 * log_prob + 0.3 * bonus - q)
     np.testing.assert_allclose(loss, expected, rtol=1e-4, atol=1e-5)
     np.testing.assert_allclose(info["entropy"], -log_prob.mean(), rtol=1e-4, atol=1e-5)
@@ -202,13 +186,13 @@ def test_critic_target_and_loss_by_hand(setup, computed):
     _, state, b = setup
     eps = f64(jax.random.normal(jax.random.PRNGKey(8), (B, ACT)))
     next_a, next_log_prob = np_sample(state.actor.params, b.next_observations, eps)
-    next_q = np_critics(state.critic.target_params, b.next_observations, next_a).min(0)
+    next_q = np_critics(state.critic.target_params, b.next_observations, next_a, True).min(0)
     bonus = np_bonus(state.rnd, b.next_observations, next_a)
     expected = b.rewards + 0.9 * (1 - b.dones) * (next_q - 0.5 * next_log_prob - 0.7 * bonus)
     np.testing.assert_allclose(computed["target"], expected, rtol=1e-4, atol=1e-5)
 
     loss, info = computed["critic"]  # on the JAX target, equal to `expected` to 1e-4
-    q = np_critics(state.critic.params, b.observations, b.actions)
+    q = np_critics(state.critic.params, b.observations, b.actions, True)
     np.testing.assert_allclose(loss, ((q - expected) ** 2).mean(1).sum(), rtol=1e-4)
     np.testing.assert_allclose(info["q_min"], q.min(0).mean(), rtol=1e-4, atol=1e-6)
 

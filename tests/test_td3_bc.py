@@ -12,7 +12,7 @@ from algorithms.td3_bc import TD3BC, TD3BCParams
 from offrl.config import load_config
 from offrl.networks import actor_layers
 from offrl.run_dir import read_checkpoint
-from tests.test_rebrac import fixed_batch, np_mlp, tree_equal
+from tests.reference import np_critics, np_mlp, random_transitions, tree_equal
 
 OBS, ACT, HIDDEN = 3, 2, 8
 P = TD3BCParams(hidden_dim=HIDDEN, batch_size=16, alpha=1.7, gamma=0.9)
@@ -22,10 +22,8 @@ def np_actor(params, obs):
     return np.tanh(np_mlp(params["params"]["MLP_0"], obs, False))
 
 
-def np_critics(params, obs, act):
-    mlp = params["params"]["VmapCritic_0"]["MLP_0"]
-    x = np.concatenate([obs, act], -1)
-    return np.stack([np_mlp(jax.tree.map(lambda a, i=i: a[i], mlp), x, False)[:, 0] for i in range(2)])
+def fixed_batch(n=16, seed=0):
+    return random_transitions(n, OBS, ACT, seed)
 
 
 @pytest.fixture
@@ -72,7 +70,7 @@ def test_critic_target_and_loss_by_hand(setup):
     target = np.asarray(ac.critic_target(state, b, key))
     noise = np.clip(0.2 * np.asarray(jax.random.normal(key, (16, ACT))), -0.5, 0.5)
     next_a = np.clip(np_actor(state.actor.target_params, b.next_observations) + noise, -1, 1)
-    next_q = np_critics(state.critic.target_params, b.next_observations, next_a).min(0)
+    next_q = np_critics(state.critic.target_params, b.next_observations, next_a, False).min(0)
     expected = b.rewards + 0.9 * (1 - b.dones) * next_q
     np.testing.assert_allclose(target, expected, rtol=1e-4, atol=1e-5)
     # No BC term in the target: the data's next actions do not enter it.
@@ -80,7 +78,7 @@ def test_critic_target_and_loss_by_hand(setup):
     np.testing.assert_array_equal(moved, target)
 
     loss, info = ac.critic_loss(state.critic.params, b, jnp.asarray(expected, jnp.float32))
-    q = np_critics(state.critic.params, b.observations, b.actions)
+    q = np_critics(state.critic.params, b.observations, b.actions, False)
     np.testing.assert_allclose(loss, ((q[0] - expected) ** 2).mean() + ((q[1] - expected) ** 2).mean(), rtol=1e-4)
     np.testing.assert_allclose(info["q_mean"], q.mean(), rtol=1e-4, atol=1e-6)
 
@@ -89,7 +87,7 @@ def test_actor_loss_by_hand(setup):
     ac, state, b = setup
     loss, info = ac.actor_loss(state.actor.params, state.critic.params, b)
     pi = np_actor(state.actor.params, b.observations)
-    q = np_critics(state.critic.params, b.observations, pi)
+    q = np_critics(state.critic.params, b.observations, pi, False)
     lmbda = 1.7 / np.abs(q[0]).mean()
     expected = -lmbda * q[0].mean() + ((pi - b.actions) ** 2).mean()  # MSE over batch and action dims
     np.testing.assert_allclose(loss, expected, rtol=1e-4)

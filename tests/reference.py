@@ -1,0 +1,67 @@
+"""Helpers shared by the test files: numpy forward passes of offrl.networks from parameter dicts (the references that
+the loss tests compare against), a tree comparison, and small made-up data sets."""
+
+import h5py
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+
+def np_mlp(mlp, x, layer_norm=False):
+    """numpy (float64) forward pass of offrl.networks.MLP from its parameter dict: Dense-ReLU(-LayerNorm) layers and a
+    linear output."""
+    n = len([k for k in mlp if k.startswith("Dense")])
+    for i in range(n):
+        x = x @ np.asarray(mlp[f"Dense_{i}"]["kernel"], np.float64) + np.asarray(mlp[f"Dense_{i}"]["bias"], np.float64)
+        if i < n - 1:
+            x = np.maximum(x, 0)
+            if layer_norm:
+                mean, var = x.mean(-1, keepdims=True), x.var(-1, keepdims=True)
+                ln = mlp[f"LayerNorm_{i}"]
+                x = (x - mean) / np.sqrt(var + 1e-6) * np.asarray(ln["scale"], np.float64) + np.asarray(ln["bias"],
+                                                                                                         np.float64)
+    return x
+
+
+def np_critics(params, obs, act, layer_norm):
+    """[num_critics, B] from offrl.networks.CriticEnsemble (an MLP of concat(obs, act) per critic, stacked)."""
+    mlp = params["params"]["VmapCritic_0"]["MLP_0"]
+    x = np.concatenate([obs, act], -1)
+    return np.stack([np_mlp(jax.tree.map(lambda a, i=i: a[i], mlp), x, layer_norm)[:, 0]
+                     for i in range(mlp["Dense_0"]["kernel"].shape[0])])
+
+
+def tree_equal(a, b):
+    return all(jax.tree.leaves(jax.tree.map(lambda x, y: bool(jnp.array_equal(x, y)), a, b)))
+
+
+def write_d4rl(path, **arrays):
+    """An hdf5 file with the given top-level arrays (and nothing else)."""
+    with h5py.File(path, "w") as f:
+        for key, value in arrays.items():
+            f.create_dataset(key, data=value)
+    return str(path)
+
+
+def hopper_arrays(n: int, dtype=np.float32, seed: int = 0) -> dict:
+    rng = np.random.default_rng(seed)
+    return {
+        "observations": rng.standard_normal((n, 11)).astype(dtype),
+        "actions": rng.uniform(-1, 1, (n, 3)).astype(dtype),
+        "rewards": rng.standard_normal(n).astype(dtype),
+        "terminals": np.zeros(n, bool),
+        "timeouts": np.zeros(n, bool),
+    }
+
+
+def random_transitions(n: int, obs_dim: int, act_dim: int, seed: int = 0):
+    """A fixed batch of random transitions (about 30 % terminal) for loss tests against hand computations."""
+    from offrl.datasets import Transitions
+
+    rng = np.random.default_rng(seed)
+    return Transitions(rng.standard_normal((n, obs_dim)).astype(np.float32),
+                       rng.uniform(-1, 1, (n, act_dim)).astype(np.float32),
+                       rng.standard_normal(n).astype(np.float32),
+                       rng.standard_normal((n, obs_dim)).astype(np.float32),
+                       rng.uniform(-1, 1, (n, act_dim)).astype(np.float32),
+                       (rng.random(n) < 0.3).astype(np.float32))
