@@ -49,6 +49,7 @@ from offrl.config import TrainConfig, at_least, check_td_learning, in_range, loa
 from offrl.datasets import DatasetError, Transitions
 from offrl.networks import MLP, CriticEnsemble, Learner
 from offrl.replay import uniform_epoch
+from offrl.sweep import float_sweep
 from offrl.training import Algorithm, load_training_data, train
 
 LOG_STD_MIN, LOG_STD_MAX = -20.0, 2.0
@@ -83,6 +84,9 @@ class IQLParams:
 @dataclass
 class IQLConfig(TrainConfig):
     algorithm: ClassVar[str] = "iql"  # what its run folders hold (run.json)
+    # the floats a sweep may vary (offrl/sweep.py): none is in a shape or in Python control flow
+    sweepable: ClassVar[tuple[str, ...]] = tuple(f"iql.{name}" for name in (
+        "actor_lr", "critic_lr", "value_lr", "gamma", "tau", "iql_tau", "beta", "max_weight"))
     normalize_states: bool = True  # CORL's IQL normalises states (normalize: true in every Gym config)
     iql: IQLParams = field(default_factory=IQLParams)
 
@@ -250,8 +254,9 @@ def main(argv=None) -> dict:
     dataset, normalizer, data = load_training_data(config)
     scale = reward_scale(dataset.episode_returns) if config.iql.normalize_reward else 1.0
     data = data._replace(rewards=data.rewards * scale)
-    algorithm = make_algorithm(config, dataset.spec.obs_dim, dataset.spec.action_dim)
-    return train(config, algorithm, dataset, normalizer, data, extra_outputs={"reward_scale": scale})
+    make = lambda c: make_algorithm(c, dataset.spec.obs_dim, dataset.spec.action_dim)
+    return train(config, make(config), dataset, normalizer, data, extra_outputs={"reward_scale": scale},
+                 sweep=float_sweep(config, make) if config.sweep else None)
 
 
 if __name__ == "__main__":

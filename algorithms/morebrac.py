@@ -32,12 +32,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from algorithms.rebrac import ActorCritic, ReBRACParams, ReBRACState, check_multiple, make_epoch
+from algorithms.rebrac import REBRAC_SWEEPABLE, ActorCritic, ReBRACParams, ReBRACState, check_multiple, make_epoch
 from offrl.cli import run_main
 from offrl.config import FieldError, TrainConfig, at_least, in_range, load_config, one_of
 from offrl.datasets import StateNormalizer, Transitions, load_arrays
 from offrl.envs import EnvSpec
 from offrl.replay import RingBuffer, sample_uniform
+from offrl.sweep import Sweep, member_arrays, setting_folder, settings, with_values
 from offrl.training import Algorithm, load_training_data, train
 from world_model.rollouts import (
     PolicyView,
@@ -107,9 +108,20 @@ class MoReBRACParams:
             raise FieldError("offline_fraction", f"+ synthetic_fraction + salient_fraction must be 1, got {total:g}")
 
 
+THRESHOLD_FIELDS = ("E_t", "E_max", "S_t", "D_t", "l_p")
+
+
 @dataclass
 class MoReBRACConfig(TrainConfig):
     algorithm: ClassVar[str] = "morebrac"  # what its run folders hold (run.json)
+    # What a sweep may vary (offrl/sweep.py): ReBRAC's floats, the vetting's numbers, and the thresholds, which
+    # each setting calibrates on the real data and its members read as arrays (`member_sweep`).
+    sweepable: ClassVar[tuple[str, ...]] = REBRAC_SWEEPABLE + tuple(f"morebrac.{name}" for name in (
+        "exploration_noise", "salient_quantile", "K_pen", "perturbation_sigma", *THRESHOLD_FIELDS))
+    sweep_refusals: ClassVar[dict[str, str]] = {
+        "world_model": "the world model is trained (stage 1) once, before the members train",
+        **{f"morebrac.{name}": "the batch fractions set the row counts of every batch (shapes)"
+           for name in ("offline_fraction", "synthetic_fraction", "salient_fraction")}}
     normalize_states: bool = False  # the policy sees raw states, as ReBRAC's (the world model normalises its own)
     rebrac: ReBRACParams = field(default_factory=ReBRACParams)
     morebrac: MoReBRACParams = field(default_factory=MoReBRACParams)
@@ -132,9 +144,6 @@ class MoReBRACState(NamedTuple):
     agent: ReBRACState
     synthetic: RingBuffer
     salient: RingBuffer
-
-
-THRESHOLD_FIELDS = ("E_t", "E_max", "S_t", "D_t", "l_p")
 
 
 def check_schedule_fits(config: TrainConfig, p: MoReBRACParams, name: str, r, section: str) -> None:
@@ -297,12 +306,18 @@ def make_morebrac(config: MoReBRACConfig, env: EnvSpec, thresholds: Thresholds, 
                      warmup_epoch=warmup_epoch, warmup_epochs=warmup_epochs)
 
 
-def calibrate_thresholds(p: MoReBRACParams, wm_spec, wm, traj, seed: int) -> tuple[Thresholds, dict]:
-    """Resolve quantile thresholds on real windows of the training dataset and say what they became."""
+def calibrate_thresholds(p: MoReBRACParams, wm_spec, wm, traj, seed: int,
+                         cache: dict | None = None) -> tuple[Thresholds, dict]:
+    """Resolve quantile thresholds on real windows of the training dataset and say what they became. `cache`
+    keeps the statistics of each vetting configuration (a sweep's settings mostly share one)."""
     switches = vetting_switches(p, every_check=True)
-    stats = jax.jit(lambda wm, traj, k: calibration_statistics(wm_spec, wm, traj, k, switches, p.calibration_windows))(
-        wm, traj, jax.random.PRNGKey(seed))  # arrays as arguments: closed over, jit would embed them as constants
-    stats = jax.device_get(stats)
+    cache = {} if cache is None else cache
+    if (switches, p.calibration_windows) not in cache:
+        stats = jax.jit(lambda wm, traj, k: calibration_statistics(wm_spec, wm, traj, k, switches,
+                                                                   p.calibration_windows))(
+            wm, traj, jax.random.PRNGKey(seed))  # arrays as arguments: closed over, jit would embed them as constants
+        cache[(switches, p.calibration_windows)] = jax.device_get(stats)
+    stats = cache[(switches, p.calibration_windows)]
     thresholds = Thresholds(calibrate(p.E_t, stats["p"]), calibrate(p.E_max, stats["p"]),
                             calibrate(p.S_t, stats["sensitivity"]), calibrate(p.D_t, stats["mc_std"]),
                             calibrate(p.l_p, stats["p"]))
@@ -311,10 +326,24 @@ def calibrate_thresholds(p: MoReBRACParams, wm_spec, wm, traj, seed: int) -> tup
     return thresholds, summary
 
 
+def member_sweep(config: MoReBRACConfig, env: EnvSpec, normalizer: StateNormalizer,
+                 thresholds: list[Thresholds]) -> Sweep:
+    """The sweep of `config.sweep`, each setting's vetting thresholds (calibrated for it, `thresholds[s]`) and
+    swept numbers per-member arrays that its members' programs read as traced scalars."""
+    grid = settings(config)
+    per_member = np.repeat(np.array(thresholds, np.float32), config.num_seeds, axis=0)  # [members, 5]
+    values = {"fields": member_arrays(config, grid), "thresholds": Thresholds(*per_member.T)}
+
+    def build(v):
+        return make_morebrac(with_values(config, v["fields"]), env, Thresholds(*v["thresholds"]), normalizer)
+
+    return Sweep(grid, values, build)
+
+
 def run(config: TrainConfig, wm_cfg: WorldModelConfig, p: MoReBRACParams, make_ac: Callable[[int], ActorCritic],
         name: str) -> dict:
     """Stage 1 (cached), threshold calibration on the training dataset, then stage 2 with the shared loop;
-    `make_ac(action_dim)` builds the actor-critic."""
+    `make_ac(action_dim)` builds the actor-critic. A sweep (MoReBRAC's config only) calibrates each setting."""
     # Read once: the transitions, the calibration windows, and the world model's data (and cache key) if it is one
     # of the world model's files.
     loaded = load_arrays(config.dataset, config.dataset_path, config.env)
@@ -323,13 +352,23 @@ def run(config: TrainConfig, wm_cfg: WorldModelConfig, p: MoReBRACParams, make_a
           f"rewards {np.round(report['r2_reward'], 3).tolist()} ({folder})")
     dataset, normalizer, offline = load_training_data(config, loaded)
     traj = make_trajectories(trajectory_arrays(loaded[0]), np.asarray(wm.state_mean), np.asarray(wm.state_std))
-    thresholds, summary = calibrate_thresholds(p, wm_spec, wm, traj, config.seed)
+    cache = {}
+    thresholds, summary = calibrate_thresholds(p, wm_spec, wm, traj, config.seed, cache)
     algorithm = make_morebrac(config, dataset.spec, thresholds, normalizer, ac=make_ac(dataset.spec.action_dim), p=p,
                               name=name)
     data = MoReBRACData(offline, traj, Simulator(wm_spec, dataset.spec, wm))
     extra = {"world_model": {"folder": str(folder), "r2_state": report["r2_state"],
                              "r2_reward": report["r2_reward"]}, "thresholds": summary}
-    return train(config, algorithm, dataset, normalizer, data, extra_outputs=extra)
+    sweep = None
+    if config.sweep:
+        per_setting = []
+        for i, setting in enumerate(settings(config)):
+            print(f"setting {setting_folder(i, setting)}: ", end="")
+            per_setting.append(calibrate_thresholds(with_values(config, setting).morebrac, wm_spec, wm, traj,
+                                                    config.seed, cache))
+        sweep = member_sweep(config, dataset.spec, normalizer, [t for t, _ in per_setting])
+        sweep = sweep._replace(extras=[{"thresholds": s} for _, s in per_setting])
+    return train(config, algorithm, dataset, normalizer, data, extra_outputs=extra, sweep=sweep)
 
 
 def main(argv=None) -> dict:

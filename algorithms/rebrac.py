@@ -29,6 +29,7 @@ from offrl.config import FieldError, TrainConfig, at_least, check_td_learning, l
 from offrl.datasets import Transitions
 from offrl.networks import CriticEnsemble, DeterministicActor, Learner
 from offrl.replay import uniform_epoch
+from offrl.sweep import float_sweep
 from offrl.training import Algorithm, load_training_data, train
 
 
@@ -62,9 +63,16 @@ class ReBRACParams:
                                                  "offrl.networks.export_actor) have no LayerNorm")
 
 
+# The ReBRAC fields a sweep may vary (offrl/sweep.py): every float of the section, none of them in a shape or in
+# Python control flow.
+REBRAC_SWEEPABLE = tuple(f"rebrac.{name}" for name in ("actor_lr", "critic_lr", "gamma", "tau", "policy_noise",
+                                                         "noise_clip", "actor_bc_coef", "critic_bc_coef"))
+
+
 @dataclass
 class ReBRACConfig(TrainConfig):
     algorithm: ClassVar[str] = "rebrac"  # what its run folders hold (run.json)
+    sweepable: ClassVar[tuple[str, ...]] = REBRAC_SWEEPABLE
     normalize_states: bool = False  # raw states, as CORL's ReBRAC (normalize_states: false in every Gym config)
     rebrac: ReBRACParams = field(default_factory=ReBRACParams)
 
@@ -203,8 +211,9 @@ def make_algorithm(config: ReBRACConfig, obs_dim: int, action_dim: int) -> Algor
 def main(argv=None) -> dict:
     config = load_config(ReBRACConfig, "rebrac", argv)
     dataset, normalizer, data = load_training_data(config)
-    algorithm = make_algorithm(config, dataset.spec.obs_dim, dataset.spec.action_dim)
-    return train(config, algorithm, dataset, normalizer, data)
+    make = lambda c: make_algorithm(c, dataset.spec.obs_dim, dataset.spec.action_dim)
+    return train(config, make(config), dataset, normalizer, data,
+                 sweep=float_sweep(config, make) if config.sweep else None)
 
 
 if __name__ == "__main__":

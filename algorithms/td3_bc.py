@@ -37,6 +37,7 @@ from offrl.cli import run_main
 from offrl.config import TrainConfig, at_least, check_td_learning, load_config
 from offrl.datasets import Transitions
 from offrl.networks import CriticEnsemble, DeterministicActor
+from offrl.sweep import float_sweep
 from offrl.training import Algorithm, load_training_data, train
 
 
@@ -64,6 +65,9 @@ class TD3BCParams:
 @dataclass
 class TD3BCConfig(TrainConfig):
     algorithm: ClassVar[str] = "td3_bc"  # what its run folders hold (run.json)
+    # the floats a sweep may vary (offrl/sweep.py): none is in a shape or in Python control flow
+    sweepable: ClassVar[tuple[str, ...]] = tuple(f"td3_bc.{name}" for name in (
+        "actor_lr", "critic_lr", "gamma", "tau", "policy_noise", "noise_clip", "alpha"))
     normalize_states: bool = True  # CORL's TD3+BC normalises states (normalize: true in every Gym config)
     td3_bc: TD3BCParams = field(default_factory=TD3BCParams)
 
@@ -108,8 +112,9 @@ def make_algorithm(config: TD3BCConfig, obs_dim: int, action_dim: int) -> Algori
 def main(argv=None) -> dict:
     config = load_config(TD3BCConfig, "td3_bc", argv)
     dataset, normalizer, data = load_training_data(config)
-    algorithm = make_algorithm(config, dataset.spec.obs_dim, dataset.spec.action_dim)
-    return train(config, algorithm, dataset, normalizer, data)
+    make = lambda c: make_algorithm(c, dataset.spec.obs_dim, dataset.spec.action_dim)
+    return train(config, make(config), dataset, normalizer, data,
+                 sweep=float_sweep(config, make) if config.sweep else None)
 
 
 if __name__ == "__main__":

@@ -183,10 +183,17 @@ class Run:
 
 def find_runs(paths: list[str | Path], log=print) -> list[Run]:
     """The finished run folders at or below `paths`: a folder with config.yaml is a run, not searched further
-    (wandb's folders are not searched); unfinished runs (no final_scores.json) are skipped with a note."""
+    (wandb's folders are not searched); unfinished runs (no final_scores.json) are skipped with a note. A sweep's
+    folder (sweep.json) is left out with a note: its settings differ in the swept values, so they are no seeds of
+    one cell; `python -m experiments.tables sweep DIR` tabulates them, and a setting's own folder, given as a
+    path, is an ordinary run."""
     runs = []
 
     def visit(folder: Path):
+        if (folder / "sweep.json").is_file():
+            log(f"left out {folder}: a sweep of {len(read_sweep(folder)['settings'])} settings; tabulate it with "
+                f"`python -m experiments.tables sweep {folder}`, or give one setting's folder")
+            return
         if (folder / "config.yaml").is_file():
             if (folder / "final_scores.json").is_file():
                 runs.append(Run.load(folder))
@@ -264,7 +271,8 @@ class Cell:
             shown = [f"{a} updates configured, final evaluation at {b}" for a, b in updates]
             raise TableError(f"{self.label}: runs of different update counts in one cell: {names(shown)}; "
                              f"keep one count (--updates N) or move the others out of the folders given")
-        flats = [{k: v for k, v in flatten_config(run.config).items() if k not in POOL_IGNORES} for run in runs]
+        flats = [{k: v for k, v in flatten_config(run.config).items() if k not in POOL_IGNORES
+                  and not (k == "sweep" and not v)} for run in runs]  # no sweep: as folders written before it
         differing = sorted(k for k in set().union(*flats) if len({repr(f.get(k)) for f in flats}) > 1)
         if differing:
             shown = [", ".join(f"{k}={f.get(k)!r}" for k in differing) for f in flats]
@@ -298,3 +306,39 @@ def group_cells(runs: list[Run], updates: int | None = None, log=print) -> dict[
         cell.runs.sort(key=lambda run: (min(run.seeds, default=0), str(run.path)))
         cell.check()
     return cells
+
+
+# sweeps (offrl/sweep.py): a row per setting of one sweep run
+def read_sweep(folder: Path) -> dict:
+    """A sweep folder's sweep.json: its fields and settings (values, subfolder) in member order."""
+    path = Path(folder) / "sweep.json"
+    try:
+        record = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError) as error:
+        raise TableError(f"{path}: not a sweep's record ({type(error).__name__}: {error})") from None
+    if not isinstance(record, dict) or not {"settings", "fields"} <= set(record):
+        raise TableError(f"{path}: not a sweep's record (no settings and fields in it)")
+    return record
+
+
+@dataclass
+class SweepRow:
+    """One setting of a sweep: its swept values and its finished run (None while unfinished)."""
+
+    values: dict
+    folder: Path
+    run: Run | None
+
+
+def sweep_rows(folder: str | Path) -> tuple[dict, list[SweepRow]]:
+    """(sweep.json, a row per setting in member order) of the sweep run in `folder`."""
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise TableError(f"{folder}: not a folder")
+    record = read_sweep(folder)
+    rows = []
+    for setting in record["settings"]:
+        path = folder / setting["folder"]
+        run = Run.load(path) if (path / "final_scores.json").is_file() else None
+        rows.append(SweepRow(setting["values"], path, run))
+    return record, rows

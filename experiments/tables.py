@@ -4,6 +4,7 @@
     python -m experiments.tables main runs/ --out docs/results                      # main.md, main.csv
     python -m experiments.tables ablation runs/ --out docs/results                  # ablation.md, ablation.csv
     python -m experiments.tables curves runs/ --out docs/results                    # curves_<dataset type>.png
+    python -m experiments.tables sweep runs/<sweep run> [--out DIR]                 # sweep.md, sweep.csv
 
 `plan` (`experiments/runner.py`) skips finished runs and continues started ones with `--resume`, runs the time
 limit stopped included. `make table` runs the last three. The algorithms, their column names, scripts and
@@ -19,6 +20,11 @@ precision (ties share the mark). Only full algorithms go into the main table; th
 algorithm (told apart by config.yaml's values of its ablation flags) go into its ablation table, as mean over
 seeds and % change against the full algorithm on the same dataset; its average row is the mean over datasets and
 the % change of that mean.
+
+Sweep table (a run with `--sweep`, offrl/sweep.py): a row per setting in the sweep's order, the swept values as
+columns, then mean +/- std over seeds of the final score, the seeds and the setting's folder; the best mean is
+bold. Main and ablation tables leave sweep folders out (`experiments.results.find_runs`); give a setting's folder
+to put that setting in them.
 """
 
 from __future__ import annotations
@@ -39,6 +45,7 @@ from experiments.results import (
     find_runs,
     group_cells,
     row_order,
+    sweep_rows,
     variant_labels,
     variant_order,
 )
@@ -226,6 +233,41 @@ def ablation_table(cells: dict[tuple, Cell], decimals: int = 1, algorithm: str |
     return Table(header, md, csv_header, table, note, list(cells.values()))
 
 
+def sweep_table(folder: Path, decimals: int = 1) -> tuple[Table, list[Path]]:
+    """A row per setting of the sweep in `folder` (see the module docstring); unfinished settings show a dash.
+    Returns the table and the setting folders behind it."""
+    record, rows = sweep_rows(folder)
+    fields = list(record["fields"])
+    fmt = f"{{:.{decimals}f}}"
+    done = [row for row in rows if row.run is not None]
+    if not done:
+        raise TableError(f"{folder}: no setting of the sweep has finished (no final_scores.json in its folders)")
+    best = max(round(float(row.run.scores.mean()), decimals) for row in done)
+    value = lambda v: f"{v:g}" if isinstance(v, float) else str(v)
+    md, table = [], []
+    for row in rows:
+        values = [value(row.values[f]) for f in fields]
+        if row.run is None:
+            md.append([*values, DASH, "", f"{row.folder.name} (unfinished)"])
+            table.append([*row.values.values(), "", "", "", str(row.folder)])
+            continue
+        scores = row.run.scores
+        text = f"{fmt.format(scores.mean())} ± {fmt.format(scores.std())}"
+        md.append([*values, mark(text, "best" if round(float(scores.mean()), decimals) == best else ""),
+                   str(len(scores)), row.folder.name])
+        table.append([*(row.values[f] for f in fields), _num(float(scores.mean())), _num(float(scores.std())),
+                      len(scores), str(row.folder)])
+    updates = sorted({row.run.updates[1] for row in done})
+    stopped = [row.folder.name for row in done if row.run.stopped_at_time_limit]
+    note = (f"{record.get('algorithm', '')} sweep in {folder}: final D4RL normalised score after "
+            f"{', '.join(f'{u:,}' for u in updates)} updates, mean ± std over seeds {done[0].run.seeds}; **bold**: "
+            f"the best setting{f'; {DASH}: unfinished' if len(done) < len(rows) else ''}."
+            + (f" Stopped at the time limit: {', '.join(stopped)}." if stopped else ""))
+    header = [*fields, "score", "seeds", "run"]
+    csv_header = [*fields, "mean", "std", "seeds", "run_dir"]
+    return Table(header, md, csv_header, table, note, []), [row.folder for row in rows]
+
+
 # curves
 def plot_curves(cells: dict[tuple, Cell], out: Path, algorithms: Sequence[str] | None = None,
                 band: str = "std") -> tuple[list[Path], list[Cell]]:
@@ -342,12 +384,25 @@ def main(argv: list[str] | None = None) -> int:
             p.add_argument("--band", choices=("std", "minmax"), default="std")
         else:
             p.add_argument("--decimals", type=int, default=1)
+    sweep = sub.add_parser("sweep", help="a sweep run's table, a row per setting: sweep.md, sweep.csv")
+    sweep.add_argument("run", type=Path, help="the sweep's run folder (the one holding sweep.json)")
+    sweep.add_argument("--out", type=Path, help="default: the sweep's run folder")
+    sweep.add_argument("--decimals", type=int, default=1)
     args = parser.parse_args(argv)
     if extra and args.command != "plan":
         parser.error("arguments after -- are for plan only")
     try:
         if args.command == "plan":
             return plan_main(args, extra)
+        if args.command == "sweep":
+            table, folders = sweep_table(args.run, args.decimals)
+            print(f"sweep: {len(folders)} settings")
+            for folder in folders:
+                print(f"  {folder}")
+            written = table.write(args.out or args.run, "sweep")
+            print("\n" + table.to_markdown())
+            print("wrote " + ", ".join(map(str, written)))
+            return 0
         cells = load_cells(args)
         if args.command == "curves":
             written, used = plot_curves(cells, args.out, args.algorithms, args.band)

@@ -26,7 +26,7 @@ import os
 import re
 import sys
 import typing
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import ClassVar, TypeVar
 
 import pyrallis
@@ -90,8 +90,16 @@ class TrainConfig:
     wandb_mode: str = "offline"  # online | offline | disabled
     wandb_project: str = "morebrac"
     resume: str = ""  # a run folder: continue it from its last checkpoint with its saved config
+    # A hyperparameter grid trained beside the seeds in one program: "section.field=v1,v2,..." per swept field,
+    # repeatable (--sweep rebrac.actor_bc_coef=0.01,0.1 --sweep rebrac.tau=0.005,0.01); docs/sweeps.md
+    sweep: list[str] = field(default_factory=list)
 
     algorithm: ClassVar[str] = ""  # the algorithm a subclass trains, as its run folders name it
+    # The dotted fields `--sweep` may vary (offrl/sweep.py): floats that the algorithm reads as arrays, never in
+    # shapes or Python control flow; () for an algorithm without sweeps.
+    sweepable: ClassVar[tuple[str, ...]] = ()
+    # Why a field or a whole section cannot be swept, where its type alone does not say (offrl.sweep.refusal).
+    sweep_refusals: ClassVar[dict[str, str]] = {}
 
     def validate(self) -> None:
         for name in ("num_seeds", "num_epochs", "updates_per_epoch", "scan_unroll", "eval_every", "eval_episodes"):
@@ -388,11 +396,19 @@ class _Parser(pyrallis.argparsing.ArgumentParser):
         for actions in [self._actions] + [g._group_actions for g in self._action_groups if config in g._group_actions]:
             actions.remove(config)
             actions.insert(1 if actions is self._actions else min(1, len(actions)), config)  # after -h, --help
+        self._make_sweep_repeatable()
         # "-1e-3" is a value, not an option (argparse's own pattern knows only "-1" and "-0.5").
         self._negative_number_matcher = re.compile(r"^-(\d+\.?\d*|\.\d+)([eE][-+]?\d+)?$|^-(inf|nan)$")
         for action in self._actions:
             if action.help is not None and not action.help.strip():  # a field without a comment: its default
                 action.help = "(default: %(default)s)"
+
+    def _make_sweep_repeatable(self) -> None:
+        """`--sweep` is given once per swept field: its values are appended, not replaced."""
+        for action in [a for a in self._actions if a.dest == "sweep"]:
+            action.__class__ = argparse._AppendAction
+            action.default, action.metavar = [], "SECTION.FIELD=V1,V2,..."
+            action.help = f"{action.help}; give it once per field"
 
     def parse_known_args(self, args=None, namespace=None):
         if not {"-h", "--help"} & set(args or ()):
@@ -458,12 +474,17 @@ def load_config(config_class: type[C], sections: str | tuple[str, ...] | None = 
     tree.pop("resume", None)
     saved = copy.deepcopy(tree)
     for dotted, value in given.items():
-        _set_dotted(tree, dotted, _Typed(value), source)
+        typed = [_Typed(v) for v in value] if isinstance(value, list) else _Typed(value)  # --sweep: a list
+        _set_dotted(tree, dotted, typed, source)
     config = decode_dataclass(config_class, tree, source)
     if resume:
         check_resume_overrides(decode_dataclass(config_class, saved, source), config, resume)
         config = dataclasses.replace(config, resume=resume)
     validate_config(config)
+    if config.sweep:
+        from offrl.sweep import check_sweep  # here: offrl.sweep reads this module
+
+        check_sweep(config)  # every setting of the grid validated as a plain config with its values
     if starts_run and config_class.algorithm and not resume and config.run_name:
         run_dir.new_run_folder(config, config_class.algorithm)  # refused now, not after the data are read
     return config

@@ -10,6 +10,9 @@
                                     stopped the run before them (`stopped_at_time_limit`)
     runs/<name>/actor_seed<k>.npz   the final actors, usable as `offrl.collect --policy`
 
+A sweep's folder (offrl/sweep.py) holds config.yaml, run.json, metrics.jsonl (every member) and the checkpoint of
+all members, sweep.json, and per setting a subfolder laid out as above whose run.json names the sweep.
+
 A folder is never reused by a new run: a `--run_name` whose folder holds a run is refused (`--resume` continues
 it). A checkpoint is `CHECKPOINT_MAGIC`, the sha256 of the payload, then the payload (msgpack of the state, the
 epoch and the algorithm); `read_checkpoint` checks all three and names the file in every error.
@@ -63,6 +66,14 @@ def folder_algorithm(folder: Path) -> str:
         return str(json.loads(meta.read_text()).get("algorithm", ""))
     except (json.JSONDecodeError, AttributeError) as error:
         raise RunDirError(f"{meta}: not readable as a run's meta file ({error})") from None
+
+
+def _sweep_of(folder: Path) -> str:
+    """The sweep whose setting `folder` holds, as its run.json names it ('' for any other folder)."""
+    try:
+        return str(json.loads((Path(folder) / "run.json").read_text()).get("sweep", ""))
+    except (OSError, json.JSONDecodeError, AttributeError):
+        return ""
 
 
 def folder_sections(folder: Path) -> tuple[str, ...]:
@@ -119,13 +130,14 @@ def _shapes(state_dict) -> dict[str, tuple]:
 
 
 class RunDir:
-    def __init__(self, path: Path, config, algorithm: str = "", wandb_name: str = ""):
+    def __init__(self, path: Path, config, algorithm: str = "", wandb_name: str = "", wandb: bool = True):
+        """`wandb` False: no wandb run for this folder (a sweep's setting folders: the sweep's folder logs)."""
         self.path = Path(path)
         self.path.mkdir(parents=True, exist_ok=True)
         self.config = config
         self.algorithm = algorithm
         self._wandb = None
-        if config.wandb_mode != "disabled":
+        if wandb and config.wandb_mode != "disabled":
             import wandb  # slow to import: only when logging to it
 
             self._wandb = wandb.init(project=config.wandb_project, name=wandb_name or self.path.name,
@@ -145,6 +157,16 @@ class RunDir:
         run = cls(folder, config, algorithm)
         run.write_config()
         (run.path / "run.json").write_text(json.dumps({"algorithm": algorithm}) + "\n")
+        return run
+
+    @classmethod
+    def open_setting(cls, folder: Path, config, algorithm: str, sweep_folder: Path) -> RunDir:
+        """The folder of one setting of the sweep in `sweep_folder` (offrl/sweep.py), made (config.yaml, and a
+        run.json that names the sweep) or, when the sweep resumes, opened; it logs no wandb run of its own."""
+        run = cls(folder, config, algorithm, wandb=False)
+        run.write_config()
+        (run.path / "run.json").write_text(json.dumps({"algorithm": algorithm,
+                                                       "sweep": str(Path(sweep_folder).name)}) + "\n")
         return run
 
     def write_config(self) -> None:
@@ -250,6 +272,10 @@ def check_resumable(folder: Path, algorithm: str, sections: tuple[str, ...] | No
     if not algorithm:
         return
     held = folder_algorithm(folder)
+    sweep = _sweep_of(folder)
+    if sweep:
+        raise RunDirError(f"--resume {folder}: the folder is one setting of the sweep in {folder.parent} (sweep.json "
+                          f"there); resume the sweep: --resume {folder.parent}")
     if held and held != algorithm:
         raise RunDirError(f"--resume {folder}: the folder holds a {held} run, and this script trains {algorithm}; "
                           f"resume it with algorithms/{held}.py")

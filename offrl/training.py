@@ -25,13 +25,15 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from offrl.cli import ExpectedError
-from offrl.config import TrainConfig, dataset_label
+from offrl.config import ConfigError, TrainConfig, dataset_label
 from offrl.datasets import Dataset, StateNormalizer, Transitions, dataset_from_arrays, load_dataset
 from offrl.evaluation import Evaluator
 from offrl.networks import export_actor
 from offrl.plotting import plot_learning_curve
 from offrl.run_dir import RunDir, read_checkpoint
 from offrl.seeds import seed_keys, seed_placement, vmap_seeds
+from offrl.sweep import Sweep, member_keys, setting_config, setting_folder, write_sweep_json
+from offrl.sweep import label as sweep_label
 
 clock = time.monotonic  # what the time limit reads; tests replace it
 
@@ -80,24 +82,81 @@ def kept_checkpoint(run: RunDir, config: TrainConfig) -> str:
             f"the metrics so far.")
 
 
+class Output(NamedTuple):
+    """A folder the loop writes and the rows (seeds or sweep members, in the real order) whose records it keeps."""
+
+    run: RunDir
+    rows: slice
+
+    def record(self, record: dict) -> dict:
+        return {k: v[self.rows] if isinstance(v, np.ndarray) else v for k, v in record.items()}
+
+    def log(self, record: dict) -> None:
+        self.run.log(self.record(record))
+
+
+def programs(algorithm: Algorithm, sweep: Sweep | None, values: Any) -> tuple[Callable, dict[bool, Callable]]:
+    """(init(keys) -> state, {warm-up?: epoch(state, data) -> (state, metrics)}), jitted and vmapped over the
+    padded rows. A plain run's hyperparameters are the constants `algorithm` closes over; a sweep's members rebuild
+    their algorithm from their row of `values` (traced: offrl/sweep.py)."""
+    phases = [False] + ([True] if algorithm.warmup_epochs else [])
+    pick = lambda algo, warm: algo.warmup_epoch if warm else algo.epoch
+    if sweep is None:
+        return jax.jit(vmap_seeds(algorithm.init)), {
+            warm: jax.jit(vmap_seeds(pick(algorithm, warm), in_axes=(0, None)), donate_argnums=0) for warm in phases}
+    init = jax.jit(vmap_seeds(lambda key, v: sweep.build(v).init(key)))
+    epochs = {warm: jax.jit(vmap_seeds(lambda state, v, data, warm=warm: pick(sweep.build(v), warm)(state, data),
+                                       in_axes=(0, 0, None)), donate_argnums=0) for warm in phases}
+    return (lambda keys: init(keys, values)), {
+        warm: (lambda state, data, fn=fn: fn(state, values, data)) for warm, fn in epochs.items()}
+
+
+def sweep_outputs(config: TrainConfig, run: RunDir, name: str, sweep: Sweep) -> list[Output]:
+    """The setting subfolders of a sweep run, made (or opened on resume) with their plain configs."""
+    n = config.num_seeds
+    outputs = []
+    for i, setting in enumerate(sweep.settings):
+        setting_run = RunDir.open_setting(run.path / setting_folder(i, setting),
+                                          setting_config(config, run.path, i, setting), name, run.path)
+        outputs.append(Output(setting_run, slice(i * n, (i + 1) * n)))
+    write_sweep_json(run.path, config, name, sweep.settings)
+    return outputs
+
+
 def train(config: TrainConfig, algorithm: Algorithm, dataset: Dataset, normalizer: StateNormalizer,
-          data: Any, extra_outputs: dict | None = None) -> dict:
+          data: Any, extra_outputs: dict | None = None, sweep: Sweep | None = None) -> dict:
     """Train all seeds, evaluating and checkpointing every `eval_every` epochs; returns the final scores.
 
     `data` is whatever the algorithm's epoch reads (a pytree, shared by all seeds); `extra_outputs` are written
     to the run folder's `extra.json` (world-model reports, calibrated thresholds). With `time_limit_minutes` the
-    run may stop before `num_epochs` (module docstring); the summary then says so."""
+    run may stop before `num_epochs` (module docstring); the summary then says so.
+
+    With `sweep` (the config's `--sweep` grid, offrl/sweep.py) the rows are the members, settings x seeds, and each
+    setting's rows get their own subfolder of the run folder, written as a plain run's folder; `algorithm` is the
+    plain one of the base config (its policy_params, act and warm-up schedule serve every member). The summary is
+    then {"settings": [each setting's summary with its "values"], "run_dir"}."""
     check_schedule(config)
+    if config.sweep and sweep is None:
+        raise ConfigError(f"--sweep: {algorithm.name} does not support sweeps (docs/sweeps.md)")
     started = clock()
     run = RunDir.create(config, algorithm.name)
-    placement = seed_placement(config.num_seeds, config.num_devices)
+    rows = config.num_seeds if sweep is None else len(sweep.settings) * config.num_seeds
+    what = "seeds" if sweep is None else "members (settings x seeds)"
+    placement = seed_placement(rows, config.num_devices)
     if placement.num_devices > 1:
-        print(f"{config.num_seeds} seeds on {placement.num_devices} devices, "
-              f"{config.num_seeds // placement.num_devices} per device")
+        print(f"{rows} {what} on {placement.num_devices} devices, {rows // placement.num_devices} per device")
+    if sweep is None:
+        keys, values, finals = seed_keys(config), None, [Output(run, slice(None))]
+        logs = finals
+    else:
+        keys, values = member_keys(config), placement.seeds(placement.pad(sweep.values))
+        finals = sweep_outputs(config, run, algorithm.name, sweep)
+        logs = [Output(run, slice(None)), *finals]
     data = placement.replicated(data)
+    init, epoch_fns = programs(algorithm, sweep, values)
     # The programs run the padded seed axis (offrl/seeds.py: never a batch of one); the rest of the loop sees the
     # real seeds only (`placement.unpad`).
-    state = jax.jit(vmap_seeds(algorithm.init))(placement.seeds(placement.pad(seed_keys(config))))
+    state = init(placement.seeds(placement.pad(keys)))
     if config.resume:
         state, start = run.load_checkpoint(placement.unpad(state))
         state = placement.pad(state)
@@ -106,15 +165,16 @@ def train(config: TrainConfig, algorithm: Algorithm, dataset: Dataset, normalize
     state = placement.seeds(state)
     if config.resume:
         run.write_config()  # what the run now is: `--resume DIR --num_epochs 6` runs to 6 and says so
-        run.truncate_metrics(start)
+        for out in logs:
+            out.run.truncate_metrics(start)
         print(f"resuming {run.path} after epoch {start} of {config.num_epochs}")
-    epoch_fns = {False: jax.jit(vmap_seeds(algorithm.epoch, in_axes=(0, None)), donate_argnums=0)}
-    if algorithm.warmup_epochs:
-        epoch_fns[True] = jax.jit(vmap_seeds(algorithm.warmup_epoch, in_axes=(0, None)), donate_argnums=0)
     if extra_outputs:
         (run.path / "extra.json").write_text(json.dumps(extra_outputs, indent=2))
-    evaluator = Evaluator(dataset.spec, algorithm.act, normalizer, config.num_seeds, config.eval_episodes,
-                          config.eval_seed)
+    if sweep is not None and (extra_outputs or sweep.extras):
+        for i, out in enumerate(finals):
+            extra = {**(extra_outputs or {}), **(sweep.extras[i] if sweep.extras else {})}
+            (out.run.path / "extra.json").write_text(json.dumps(extra, indent=2))
+    evaluator = Evaluator(dataset.spec, algorithm.act, normalizer, rows, config.eval_episodes, config.eval_seed)
     scores, epoch, stopped = None, start, False
     bar = tqdm(range(start + 1, config.num_epochs + 1), initial=start, total=config.num_epochs,
                desc=f"{algorithm.name} {dataset_label(config)}")
@@ -126,18 +186,19 @@ def train(config: TrainConfig, algorithm: Algorithm, dataset: Dataset, normalize
         for key, value in metrics.items():
             bad = ~np.isfinite(value)
             if bad.any():
-                seeds = (config.seed + np.flatnonzero(bad)).tolist()
-                raise TrainingDiverged(f"{key} became NaN or inf in epoch {epoch} for seeds {seeds}; stopped. "
-                                       + kept_checkpoint(run, config))
+                raise TrainingDiverged(f"{key} became NaN or inf in epoch {epoch} for {row_names(config, sweep, bad)}; "
+                                       f"stopped. " + kept_checkpoint(run, config))
         updates = epoch * config.updates_per_epoch
-        run.log({"epoch": epoch, "updates": updates, "updates_per_second": config.updates_per_epoch / seconds,
-                 **metrics})
+        for out in logs:
+            out.log({"epoch": epoch, "updates": updates, "updates_per_second": config.updates_per_epoch / seconds,
+                     **metrics})
         elapsed = clock() - started
         stopped = (config.time_limit_minutes > 0 and elapsed > 60 * config.time_limit_minutes
                    and epoch < config.num_epochs)
         if epoch % config.eval_every == 0 or epoch == config.num_epochs or stopped:
             scores = evaluator(placement.unpad(algorithm.policy_params(state)))
-            run.log({"epoch": epoch, "updates": updates, **{f"eval/{k}": v for k, v in scores.items()}})
+            for out in logs:
+                out.log({"epoch": epoch, "updates": updates, **{f"eval/{k}": v for k, v in scores.items()}})
             run.save_checkpoint(placement.unpad(state), epoch)
             bar.set_postfix(score=f"{scores['normalized_score'].mean():.1f}")
         if stopped:
@@ -148,18 +209,39 @@ def train(config: TrainConfig, algorithm: Algorithm, dataset: Dataset, normalize
             break
     if scores is None:  # resumed a finished run: evaluate its final state again
         scores = evaluator(placement.unpad(algorithm.policy_params(state)))
-    summary = run.write_final_scores(scores, epoch, epoch * config.updates_per_epoch, stopped_at_time_limit=stopped)
     params = jax.device_get(placement.unpad(algorithm.policy_params(state)))
-    for k in range(config.num_seeds):
-        export_actor(jax.tree.map(lambda x, k=k: x[k], params), normalizer.mean, normalizer.std,
-                     run.path / f"actor_seed{config.seed + k}.npz")
-    plot_learning_curve(run.metrics(), run.path / "learning_curve.png",
-                        title=f"{algorithm.name} on {dataset_label(config)} ({config.num_seeds} seeds)")
+    summaries = []
+    for i, out in enumerate(finals):
+        summary = out.run.write_final_scores(out.record(scores), epoch, epoch * config.updates_per_epoch,
+                                             stopped_at_time_limit=stopped)
+        first = 0 if sweep is None else i * config.num_seeds
+        for k in range(config.num_seeds):
+            export_actor(jax.tree.map(lambda x, m=first + k: x[m], params), normalizer.mean, normalizer.std,
+                         out.run.path / f"actor_seed{config.seed + k}.npz")
+        title = f"{algorithm.name} on {dataset_label(config)} ({config.num_seeds} seeds)"
+        if sweep is not None:
+            title += f"\n{sweep_label(sweep.settings[i])}"
+        plot_learning_curve(out.run.metrics(), out.run.path / "learning_curve.png", title=title)
+        score = summary["normalized_score"]
+        setting = "" if sweep is None else f" [{sweep_label(sweep.settings[i])}]"
+        print(f"{algorithm.name} {dataset_label(config)}{setting}: normalised score {score['mean']:.1f} +/- "
+              f"{score['std']:.1f} over {config.num_seeds} seeds after {summary['updates']} updates"
+              f"{' (stopped at the time limit)' if stopped else ''} -> {out.run.path}")
+        summary["run_dir"] = str(out.run.path)
+        if sweep is not None:
+            summary["values"] = sweep.settings[i]
+        summaries.append(summary)
     evaluator.close()
-    run.close()
-    score = summary["normalized_score"]
-    print(f"{algorithm.name} {dataset_label(config)}: normalised score {score['mean']:.1f} +/- {score['std']:.1f} "
-          f"over {config.num_seeds} seeds after {summary['updates']} updates"
-          f"{' (stopped at the time limit)' if stopped else ''} -> {run.path}")
-    summary["run_dir"] = str(run.path)
-    return summary
+    for out in logs:
+        out.run.close()
+    return summaries[0] if sweep is None else {"settings": summaries, "run_dir": str(run.path)}
+
+
+def row_names(config: TrainConfig, sweep: Sweep | None, bad: np.ndarray) -> str:
+    """"seeds [0, 3]", or for a sweep "members [rebrac.tau=0.01 seed 1, ...]", of the rows where `bad` holds."""
+    rows = np.flatnonzero(bad)
+    if sweep is None:
+        return f"seeds {(config.seed + rows).tolist()}"
+    n = config.num_seeds
+    return "members [" + ", ".join(f"{sweep_label(sweep.settings[m // n])} seed {config.seed + m % n}"
+                                   for m in rows) + "]"
