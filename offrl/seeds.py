@@ -101,8 +101,10 @@ class SeedPlacement(NamedTuple):
         return jax.device_put(tree, NamedSharding(self.mesh, PartitionSpec()))
 
 
-def seed_placement(num_seeds: int, num_devices: int = 0, devices: list | None = None) -> SeedPlacement:
-    """`num_devices` devices (0: the most of the available ones that split `num_seeds` evenly)."""
+def seed_placement(num_seeds: int, num_devices: int = 0, devices: list | None = None,
+                   rows: str = "num_seeds") -> SeedPlacement:
+    """`num_devices` devices (0: the most of the available ones that split `num_seeds` evenly); `rows` names the
+    row count in errors (a sweep's members: settings x num_seeds)."""
     devices = jax.devices() if devices is None else devices
     if num_devices < 0 or num_devices > len(devices):
         raise ConfigError(f"num_devices is {num_devices}, but {len(devices)} {devices[0].platform} device(s) are "
@@ -111,8 +113,8 @@ def seed_placement(num_seeds: int, num_devices: int = 0, devices: list | None = 
     if num_devices == 0:
         num_devices = automatic
     elif num_seeds % num_devices:
-        raise ConfigError(f"num_seeds ({num_seeds}) must be a multiple of num_devices ({num_devices}): each device "
-                          f"trains num_seeds / num_devices seeds; change one of them (num_devices 0 picks "
+        raise ConfigError(f"{rows} ({num_seeds}) must be a multiple of num_devices ({num_devices}): each device "
+                          f"trains {rows} / num_devices seeds; change one of them (num_devices 0 picks "
                           f"{automatic} here)")
     if num_devices == 1:
         return SeedPlacement(None, num_seeds)

@@ -142,7 +142,8 @@ def train(config: TrainConfig, algorithm: Algorithm, dataset: Dataset, normalize
     run = RunDir.create(config, algorithm.name)
     rows = config.num_seeds if sweep is None else len(sweep.settings) * config.num_seeds
     what = "seeds" if sweep is None else "members (settings x seeds)"
-    placement = seed_placement(rows, config.num_devices)
+    placement = seed_placement(rows, config.num_devices, rows="num_seeds" if sweep is None else
+                               "the sweep's members (settings x num_seeds)")
     if placement.num_devices > 1:
         print(f"{rows} {what} on {placement.num_devices} devices, {rows // placement.num_devices} per device")
     if sweep is None:

@@ -48,7 +48,7 @@ def test_the_lab_command_lists_its_subcommands_and_algorithms(capsys):
         tables.main(["--help"])
     assert exit_info.value.code == 0
     out = capsys.readouterr().out
-    assert out.startswith("usage: python -m experiments.tables") and "{plan,main,ablation,curves}" in out
+    assert out.startswith("usage: python -m experiments.tables") and "{plan,main,ablation,curves,sweep}" in out
     with pytest.raises(SystemExit):
         tables.main(["plan", "--help"])
     out = " ".join(capsys.readouterr().out.split())
