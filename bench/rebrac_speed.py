@@ -1,6 +1,6 @@
-"""ReBRAC training speed: updates per second on a 1M-transition dataset for 1, 5 and 10 vmapped seeds.
+"""ReBRAC training speed: updates per second on a 1M-transition dataset for 1, 10, 30 and 100 vmapped seeds.
 
-    python bench/rebrac_speed.py [--seeds 1 5 10] [--epochs 3] [--size 1000000] [--unroll 1 4] [--baseline]
+    python bench/rebrac_speed.py [--seeds 1 10 30 100] [--epochs 3] [--size 1000000] [--unroll 1 4] [--baseline]
 
 Runs on JAX's default backend (the GPU when there is one; JAX_PLATFORMS=cpu forces the CPU). Each row times whole
 jitted epochs of 1000 updates after one warm-up epoch, excluding evaluation. `--baseline` also times, in the same
@@ -60,7 +60,7 @@ def corl_style_epoch(ac: ActorCritic, updates: int):
 
 def main() -> None:
     parser = argparse.ArgumentParser()
-    parser.add_argument("--seeds", type=int, nargs="+", default=[1, 5, 10])
+    parser.add_argument("--seeds", type=int, nargs="+", default=[1, 10, 30, 100])
     parser.add_argument("--epochs", type=int, default=3)
     parser.add_argument("--updates", type=int, default=1000)
     parser.add_argument("--size", type=int, default=1_000_000)
