@@ -45,6 +45,7 @@ from the same call.
 import argparse
 import json
 import os
+import resource
 import subprocess
 import sys
 import tempfile
@@ -231,10 +232,15 @@ def common_window(per_process: list[list[tuple[float, float, int]]]) -> tuple[fl
     return end - start, done
 
 
-def run_processes(args, n: int, stubs: str, out: str) -> list[list[tuple[float, float, int]]]:
+def child_env(args, stubs: str) -> dict:
     env = dict(os.environ, CORL_BENCH_SIZE=str(args.size), PYTHONUNBUFFERED="1",
                PYTHONPATH=os.pathsep.join([stubs] + [p for p in [os.environ.get("PYTHONPATH")] if p]))
     env.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
+    return env
+
+
+def run_processes(args, n: int, stubs: str, out: str) -> list[list[tuple[float, float, int]]]:
+    env = child_env(args, stubs)
     flags = ["--dataset_name", args.dataset_name, "--num_epochs", str(args.epochs),
              "--num_updates_on_epoch", str(args.updates), "--batch_size", str(args.batch_size),
              "--eval_every", str(10 * args.epochs + 1000), "--eval_episodes", "1"]
@@ -301,10 +307,13 @@ def main() -> None:
         os.makedirs(stubs)
         os.makedirs(out, exist_ok=True)
         write_stubs(stubs)
-        probe = subprocess.run([sys.executable, "-c", ("import jax; d = jax.devices()[0]; "
-                                "print(f'{d.platform} {d.device_kind}; jax {jax.__version__}')")],
-                               env=dict(os.environ, XLA_PYTHON_CLIENT_PREALLOCATE="false"),
-                               capture_output=True, text=True, check=True)
+        # the script's imports, with the stubs, and the device, before N processes start
+        probe = subprocess.run([sys.executable, "-c", (
+            "import chex, d4rl, flax, gym, jax, optax, pyrallis, tqdm, wandb; d = jax.devices()[0]; "
+            "print(f'{d.platform} {d.device_kind}; jax {jax.__version__}')")], env=child_env(args, stubs),
+            capture_output=True, text=True, check=False)
+        if probe.returncode != 0:
+            sys.exit(f"CORL's script could not import what it needs here:\n{probe.stderr[-2000:]}")
         print(f"device: {probe.stdout.strip()}; CORL's {os.path.basename(args.corl_script)} as N processes; "
               f"dataset {args.size} transitions; batch {args.batch_size}; {args.updates} updates per epoch; "
               f"{args.epochs} epochs, {args.epochs - 2} timed")
@@ -320,8 +329,9 @@ def main() -> None:
             window = f"{seconds:.1f} | {done / seconds:,.0f}" if seconds > 0 else "0 | -"
             print(f"| {n} | {sum(rates) / n:,.0f} ({min(rates):,.0f}-{max(rates):,.0f}) | {sum(rates):,.0f} | "
                   f"{window} |", flush=True)
-            print(f"<!-- {n} processes: {time.perf_counter() - tic:.0f} s wall-clock, start to last exit -->",
-                  flush=True)
+            rss = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 2**20
+            print(f"<!-- {n} processes: {time.perf_counter() - tic:.0f} s wall-clock, start to last exit; largest "
+                  f"child so far {rss:.1f} GiB resident -->", flush=True)
     if args.ours:
         print("\n| seeds | CORL, N processes: seed-updates/s | ours, N vmapped seeds: seed-updates/s | ours / CORL |"
               "\n|---|---|---|---|", flush=True)
