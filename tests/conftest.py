@@ -4,6 +4,11 @@ import tempfile
 
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 os.environ.setdefault("WANDB_MODE", "disabled")
+# The tests' programs are tiny, so compiling them is most of the suite's time, and on the CPU most of a compile is
+# LLVM's optimisation of the generated code. Level 0 compiles several times faster and runs the same operations in
+# the same order (XLA, not LLVM, decides the order of floating-point sums), so results do not change.
+CPU_COMPILE_FLAGS = "--xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true"
+os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {CPU_COMPILE_FLAGS}".strip()
 
 # One persistent compilation cache for the whole run, shared by the xdist workers (they inherit the variable from
 # the controller, which made the folder): many tests compile the same programs from fresh closures (a run and its
@@ -12,6 +17,8 @@ os.environ.setdefault("WANDB_MODE", "disabled")
 _COMPILATION_CACHE = None
 if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
     _COMPILATION_CACHE = os.environ["JAX_COMPILATION_CACHE_DIR"] = tempfile.mkdtemp(prefix="offrl-tests-jax-cache-")
+# Every program, however quick to compile: at the flags above most compile in well under JAX's default floor of 1 s.
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
 
 import pytest
 

@@ -26,7 +26,7 @@ SCRIPT = textwrap.dedent("""
             "--rebrac.hidden_dim", "16", "--rebrac.batch_size", "32"]
     seen = []
     original = training.seed_placement
-    training.seed_placement = lambda *a: seen.append(original(*a)) or seen[-1]
+    training.seed_placement = lambda *a, **k: seen.append(original(*a, **k)) or seen[-1]
     results = {d: rebrac.main(tiny + ["--run_name", f"d{d}", "--num_devices", str(d)]) for d in (4, 1, 2)}
     assert [p.num_devices for p in seen] == [4, 1, 2]
     assert [original(n).num_devices for n in (6, 8, 5)] == [3, 4, 1]  # automatic: the most that split evenly
@@ -57,7 +57,8 @@ SCRIPT = textwrap.dedent("""
 
 
 def test_seeds_split_over_four_devices_match_one_device(hopper_random_file, tmp_path):
-    env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=4", "JAX_PLATFORMS": "cpu",
+    flags = f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count=4"  # conftest's flags too
+    env = {**os.environ, "XLA_FLAGS": flags, "JAX_PLATFORMS": "cpu",
            "PYTHONPATH": str(Path(__file__).resolve().parents[1])}
     proc = subprocess.run([sys.executable, "-c", SCRIPT, hopper_random_file, str(tmp_path)], env=env, check=False,
                           capture_output=True, text=True, timeout=600)
