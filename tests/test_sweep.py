@@ -327,3 +327,60 @@ def test_resume_continues_a_sweep_to_where_it_ends_uninterrupted(sweep_run, hopp
             assert max_difference(actor(ours, seed), actor(theirs, seed)) < 1e-6
         epochs = lambda f: [json.loads(line)["epoch"] for line in (f / "metrics.jsonl").read_text().splitlines()]
         assert epochs(ours) == epochs(theirs)
+
+
+def test_a_morebrac_member_synthesises_and_trains_as_a_plain_run_of_its_setting(hopper_random_file):
+    """Setting 1 (K_pen 2, with its own thresholds: a penalty onset l_p of 0, so every accepted reward is
+    penalised) of a K_pen sweep: its members' synthetic buffers and actors after one hybrid epoch match a plain
+    MoReBRAC of that setting, and differ from setting 0's (K_pen 1, no penalty)."""
+    from offrl.datasets import load_dataset
+    from offrl.training import programs
+
+    argv = ["--updates_per_epoch", "4", "--rebrac.hidden_dim", "8", "--rebrac.num_layers", "1",
+            "--rebrac.batch_size", "8", "--morebrac.rollouts", "8", "--morebrac.rollout_length", "2",
+            "--morebrac.synth_every", "2", "--morebrac.warmup_updates", "0", "--morebrac.synthetic_capacity", "64",
+            "--morebrac.salient_capacity", "16", "--morebrac.perturbations", "2", "--morebrac.mc_passes", "2",
+            "--num_seeds", "2", "--world_model.history", "3", "--world_model.lstm_layers", "1",
+            "--world_model.lstm_hidden", "8", "--world_model.gru_hidden", "8", "--world_model.vae_hidden", "8"]
+    config = load_config(morebrac.MoReBRACConfig, MOREBRAC, [*argv, "--sweep", "morebrac.K_pen=1,2"],
+                         starts_run=False)
+    open_gates = {"E_t": 1e9, "E_max": 1e9, "S_t": 1e9, "D_t": 1e9}  # every live candidate passes
+    thresholds = [Thresholds(**open_gates, l_p=1e9), Thresholds(**open_gates, l_p=0.0)]
+    env, identity = env_spec("hopper"), StateNormalizer.identity(11)
+    cfg = config.world_model
+    spec = WorldModelSpec(dynamics_spec(cfg, 11, 3), cfg.vae_hidden)
+    key = jax.random.PRNGKey(0)
+    z = jnp.zeros(11)
+    wm = WorldModel(init_dynamics(spec.dynamics, key)[1], spec.vae_net.init(key, jnp.zeros((1, 14))), z, z + 1,
+                    DeltaStats(z, z + 1, z[0], z[0] + 1))
+    dataset = load_dataset(dataset_path=hopper_random_file)
+    traj = make_trajectories(trajectory_arrays(load_arrays(dataset_path=hopper_random_file)[0]), np.zeros(11),
+                             np.ones(11))
+    data = morebrac.MoReBRACData(dataset.transitions, traj, Simulator(spec, env, wm))
+
+    def one_epoch(algorithm, sweep, keys, values):
+        init, epochs = programs(algorithm, sweep, values)
+        state, _ = epochs[False](init(keys), data)
+        return jax.device_get(state)
+
+    plain_config = load_config(morebrac.MoReBRACConfig, MOREBRAC, [*argv, "--morebrac.K_pen", "2"], starts_run=False)
+    plain = one_epoch(morebrac.make_morebrac(plain_config, env, thresholds[1], identity), None,
+                      seed_keys(plain_config), None)
+    base = morebrac.make_morebrac(config, env, thresholds[0], identity)
+    sweep = morebrac.member_sweep(config, env, identity, thresholds)
+    members = one_epoch(base, sweep, member_keys(config), sweep.values)
+    assert plain.synthetic.fill[0] > 0  # the epoch synthesised, so the rewards below are penalised ones
+
+    def rows(state, first):  # members first, first + 1 of a state with a leading member axis
+        return jax.tree.map(lambda x: np.asarray(x[first:first + 2], np.float64), state)
+
+    ours, theirs, other = rows(members, 2), rows(plain, 0), rows(members, 0)
+    for a, b in zip(jax.tree.leaves(ours), jax.tree.leaves(theirs)):
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
+    # setting 0 is unpenalised: a member mapping or threshold row mix-up would have matched it instead
+    for k in (0, 1):
+        filled = int(min(ours.synthetic.fill[k], other.synthetic.fill[k]))
+        penalised, unpenalised = ours.synthetic.data.rewards[k, :filled], other.synthetic.data.rewards[k, :filled]
+        assert filled > 0 and np.all(penalised != unpenalised)
+    assert max(float(np.abs(a - b).max()) for a, b in zip(jax.tree.leaves(ours.agent.actor.params),
+                                                           jax.tree.leaves(other.agent.actor.params))) > 1e-6
