@@ -1,6 +1,8 @@
 """The stacked LSTM encoder on both schedules ("layers", "wavefront") against a plain float64 layer-by-layer LSTM
 with the same parameters, and the two schedules against each other."""
 
+from functools import partial
+
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
@@ -45,10 +47,17 @@ def setup(history, layers, seed=0, schedule="layers"):
     model, params = init_dynamics(spec, jax.random.PRNGKey(seed))
     # Non-zero biases (they start at zero) so the bias path is checked too.
     lstm = params["params"]["lstm"]
-    lstm["bias"] = 0.5 * jax.random.normal(jax.random.PRNGKey(seed + 1), lstm["bias"].shape)
+    lstm["bias"] = _bias(seed, lstm["bias"].shape)
     return spec, model, params
 
 
+# Jitted, as `windows`: one small program per shape instead of a compile for every eager operation; the same numbers.
+@partial(jax.jit, static_argnums=(0, 1))
+def _bias(seed, shape):
+    return 0.5 * jax.random.normal(jax.random.PRNGKey(seed + 1), shape)
+
+
+@partial(jax.jit, static_argnums=(0, 1, 2))
 def windows(batch_shape, history, seed=0):
     ks, ka, kp = jax.random.split(jax.random.PRNGKey(100 + seed), 3)
     states = jax.random.normal(ks, (*batch_shape, history, OBS))
@@ -78,8 +87,14 @@ def inputs(states, actions, pad):
     return np.concatenate([states, actions, pad[..., None]], -1)
 
 
+# Each case a distinct path through the schedules (the code does not depend on the sizes otherwise; every window
+# has padded positions). The defaults, 10 x 10, add nothing but compile time: the program unrolls every cell.
+#   (3, 2)  more positions than layers: on the wavefront, diagonals on which every layer is active
+#   (4, 6)  more layers than positions: diagonals on which only a middle band of layers is active
+#   (1, 3)  history 1: `prefix` runs an empty window (zero carries), `encode` a single position
+#   (5, 1)  one layer: no hidden_kernel
 @schedules
-@pytest.mark.parametrize("history, layers", [(10, 10), (3, 2), (4, 6), (1, 3), (5, 1)])
+@pytest.mark.parametrize("history, layers", [(3, 2), (4, 6), (1, 3), (5, 1)])
 def test_schedule_equals_the_layer_by_layer_reference(history, layers, schedule):
     _, model, params = setup(history, layers, schedule=schedule)
     states, actions, pad = windows((7,), history)
@@ -98,9 +113,10 @@ def test_schedule_equals_the_layer_by_layer_reference(history, layers, schedule)
 
 @schedules
 def test_call_equals_prefix_then_last_then_refine(schedule):
-    spec, model, params = setup(10, 10, schedule=schedule)
+    # Several layers and positions (more positions than layers); the reference test covers the other shapes.
+    spec, model, params = setup(4, 3, schedule=schedule)
     params = jax.tree.map(lambda v: v + 0.05, params)  # move the zero-initialised head
-    states, actions, pad = windows((6,), 10)
+    states, actions, pad = windows((6,), 4)
     hidden = jax.random.normal(jax.random.PRNGKey(3), (6, spec.gru_hidden))
     *_, full, split = encodings(model, params, states, actions, pad, hidden)
     for a, b in zip(full, split):
@@ -140,11 +156,12 @@ def test_leading_batch_dims(schedule):
         np.testing.assert_allclose(enc_pert[j], reference_lstm(lstm, x_j)[2][:, -1], atol=1e-5)
 
 
-@pytest.mark.parametrize("history, layers", [(5, 4), (1, 3)])
+@pytest.mark.parametrize("history, layers", [(3, 2), (1, 3)])
 def test_the_schedules_agree(history, layers):
     """Same parameters (init does not depend on the schedule), the same prefix carries, encodings, `last`,
-    predictions of __call__ and gradients of __call__, up to float32 rounding of a different order. (Smaller than
-    the defaults, which the reference test checks for both, to keep the compiles of the gradients short.)"""
+    predictions of __call__ and gradients of __call__, up to float32 rounding of a different order. (Small, to keep
+    the compiles of the gradients short: (3, 2) has more positions than layers and several layers, (1, 3) an empty
+    prefix and more layers than positions; the reference test checks each schedule on more shapes.)"""
     spec, layers_model, params = setup(history, layers)
     wave_spec, wave_model, wave_params = setup(history, layers, schedule="wavefront")
     assert wave_spec.lstm_schedule == "wavefront" and wave_model.spec.lstm_schedule == "wavefront"
