@@ -78,11 +78,13 @@ def test_dynamics_shapes_and_horizon_masks():
     arrays = flat_arrays([4, 6])
     traj = make_trajectories(arrays, np.zeros(2, np.float32), np.ones(2, np.float32))
     model, params = init_dynamics(spec.dynamics, jax.random.PRNGKey(0))
-    states, actions, pad = gather_windows(traj, jnp.array([0, 1]), 3)
-    pred = model.apply(params, states, actions, pad, zero_hidden(spec.dynamics, (2,)))
+    states, actions, pad = jax.jit(gather_windows, static_argnums=2)(traj, jnp.array([0, 1]), 3)
+    pred = jax.jit(model.apply)(params, states, actions, pad, zero_hidden(spec.dynamics, (2,)))
     assert pred.delta.shape == (2, 2) and pred.reward.shape == (2,) and pred.hidden.shape == (2, 16)
     stats = DeltaStats(jnp.zeros(2), jnp.ones(2), jnp.zeros(()), jnp.ones(()))
-    next_state, reward, valid, _ = multistep(spec, params, traj, stats, jnp.array([2, 4, 8]), horizon=3)
+    # Jitted, as the tests below: one compile of the whole computation instead of one per eager operation.
+    next_state, reward, valid, _ = jax.jit(multistep, static_argnums=(0, 5))(spec, params, traj, stats,
+                                                                             jnp.array([2, 4, 8]), 3)
     assert next_state.shape == (3, 3, 2) and reward.shape == (3, 3)
     valid = np.asarray(valid)  # [h, batch]
     # Episode 0 is rows 0-3: from row 2, steps on rows 2 and 3 are valid and row 4 is past its end.
@@ -117,9 +119,10 @@ def test_lstm_only_simulator_has_no_gru_and_carries_no_state():
     assert "gru" not in params["params"] and "gru" in init_dynamics(tiny_spec().dynamics, jax.random.PRNGKey(0))[1][
         "params"]
     params = jax.tree.map(lambda x: x + 0.1, params)  # move the zero-initialised head
-    states, actions, pad = gather_windows(traj, jnp.array([1, 4]), 3)
-    a = model.apply(params, states, actions, pad, zero_hidden(spec, (2,)))
-    b = model.apply(params, states, actions, pad, jnp.ones((2, 16)))
+    states, actions, pad = jax.jit(gather_windows, static_argnums=2)(traj, jnp.array([1, 4]), 3)
+    apply = jax.jit(model.apply)
+    a = apply(params, states, actions, pad, zero_hidden(spec, (2,)))
+    b = apply(params, states, actions, pad, jnp.ones((2, 16)))
     np.testing.assert_allclose(a.delta, b.delta)
     np.testing.assert_allclose(b.hidden, 1.0)
 
@@ -163,10 +166,11 @@ def test_mc_dropout_varies_only_with_dropout_on():
         spec = tiny_spec(dropout=rate)
         model, params = init_dynamics(spec.dynamics, jax.random.PRNGKey(0))
         params = jax.tree.map(lambda x: x + 0.1, params)  # move the zero-initialised head
-        states, actions, pad = gather_windows(traj, jnp.arange(8), 3)
+        states, actions, pad = jax.jit(gather_windows, static_argnums=2)(traj, jnp.arange(8), 3)
         h = zero_hidden(spec.dynamics, (8,))
-        passes = jnp.stack([model.apply(params, states, actions, pad, h, deterministic=False,
-                                        rngs={"dropout": jax.random.PRNGKey(k)}).delta for k in range(3)])
+        passes = jax.jit(lambda params, states, actions, pad, h, model=model: jnp.stack([model.apply(
+            params, states, actions, pad, h, deterministic=False, rngs={"dropout": jax.random.PRNGKey(k)}).delta
+            for k in range(3)]))(params, states, actions, pad, h)
         _, std = spread(passes)
         if varies:
             assert bool((std > 1e-4).all())
@@ -186,16 +190,18 @@ def test_vae_scores_off_manifold_points_worse():
     opt = optax.adam(3e-3)
     state = opt.init(params)
 
-    @jax.jit
-    def step(params, state, key):
+    def step(carry, key):
+        params, state = carry
         k1, k2 = jax.random.split(key)
         x = jnp.asarray(on)[jax.random.randint(k1, (128,), 0, 2000)]
         loss, grads = jax.value_and_grad(lambda p: vae_loss(net, p, x, k2, 0.5)[0])(params)
         updates, state = opt.update(grads, state)
-        return optax.apply_updates(params, updates), state, loss
+        return (optax.apply_updates(params, updates), state), loss
 
-    for k in range(600):
-        params, state, _ = step(params, state, jax.random.PRNGKey(k))
+    # 600 steps on keys PRNGKey(0..599), as one scan: one call instead of 600 (each with its own keys' eager ops).
+    train = jax.jit(lambda params, state: jax.lax.scan(step, (params, state),
+                                                       jax.vmap(jax.random.PRNGKey)(jnp.arange(600)))[0])
+    params, state = train(params, state)
     off = on + np.array([0.0, 0.8, 0.0], np.float32)  # same s_0 and a, pushed off the line
     p_on, p_off = negative_elbo(net, params, jnp.asarray(on[:500]), 0.5), negative_elbo(net, params,
                                                                                          jnp.asarray(off[:500]), 0.5)
@@ -270,8 +276,14 @@ def test_world_model_cache_reuses_and_retrains(tmp_path, hopper_random_file, mon
     for a, b in zip(run(spec2, wm2, states, actions, pad, hidden), run(spec3, wm3, states, actions, pad, hidden)):
         np.testing.assert_allclose(a, b, atol=1e-5)
     monkeypatch.undo()
+    # A changed setting misses the cache and trains again, into another folder. (What it trains is the first
+    # call's training, checked above: here `fit` hands back the first model instead of compiling a second one.)
+    fits = []
+    monkeypatch.setattr(wm_train, "fit", lambda *args, **kwargs: fits.append(args[0]) or (wm, spec, dict(report)))
     changed = WorldModelConfig(**{**TINY, "dropout": 0.2}, dataset_paths=[hopper_random_file], cache_dir=str(tmp_path))
     assert wm_train.world_model_for(config, changed, log=lambda *_: None)[3] != folder
+    assert fits == [changed]
+    monkeypatch.undo()
     # The same settings elsewhere (another cache folder) hash alike: the folder is not part of the key.
     digest = cache.data_digest(sequences.load_trajectories([("", hopper_random_file)], "hopper")[0])
     before = cache.fingerprint(cfg, digest, "hopper")
@@ -378,8 +390,8 @@ def test_lstm_schedule_is_not_in_the_fingerprint_and_is_checked(hopper_random_fi
 
 def test_dynamics_loss_is_finite_and_differentiable():
     spec, traj, params, stats = tiny_model([10, 10])
-    loss, grads = jax.value_and_grad(dynamics_loss, argnums=1)(spec, params, traj, stats, jnp.arange(0, 20, 3), 3,
-                                                               jax.random.PRNGKey(1))
+    loss, grads = jax.jit(jax.value_and_grad(dynamics_loss, argnums=1), static_argnums=(0, 5))(
+        spec, params, traj, stats, jnp.arange(0, 20, 3), 3, jax.random.PRNGKey(1))
     assert np.isfinite(float(loss)) and all(np.isfinite(g).all() for g in jax.tree.leaves(grads))
 
 
