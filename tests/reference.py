@@ -65,3 +65,22 @@ def random_transitions(n: int, obs_dim: int, act_dim: int, seed: int = 0):
                        rng.standard_normal((n, obs_dim)).astype(np.float32),
                        rng.uniform(-1, 1, (n, act_dim)).astype(np.float32),
                        (rng.random(n) < 0.3).astype(np.float32))
+
+
+def nan_after_actor_steps(make_algorithm, steps: int):
+    """`make_algorithm` (ReBRAC's) with an epoch whose critic_loss turns NaN once the actor has taken more than
+    `steps` steps: a run that diverges at a known epoch (with 4 updates per epoch and policy_freq 2, the actor takes
+    2 steps per epoch, so steps=4 diverges in epoch 3). Shared by the tests of what a diverged run says and keeps,
+    so that they compile one poisoned program."""
+
+    def poisoned(config, obs_dim, action_dim):
+        algo = make_algorithm(config, obs_dim, action_dim)
+
+        def epoch(state, data):
+            state, info = algo.epoch(state, data)
+            return state, {**info, "critic_loss": info["critic_loss"] * jnp.where(
+                state.actor.opt_state[0].count > steps, jnp.nan, 1.0)}
+
+        return algo._replace(epoch=epoch)
+
+    return poisoned

@@ -13,6 +13,7 @@ from algorithms import rebrac, td3_bc
 from experiments.results import dataset_row, find_runs, group_cells
 from offrl.config import ConfigError, TrainConfig
 from offrl.run_dir import RunDir, RunDirError, check_resumable, read_checkpoint
+from tests.reference import nan_after_actor_steps
 
 TINY = ["--num_epochs", "2", "--updates_per_epoch", "4", "--eval_every", "2", "--eval_episodes", "1",
         "--num_seeds", "2", "--wandb_mode", "disabled", "--rebrac.hidden_dim", "16", "--rebrac.batch_size", "32"]
@@ -112,23 +113,15 @@ def test_a_checkpoint_of_another_architecture_says_what_it_holds(finished):
 
 
 def test_divergence_before_the_first_checkpoint_says_none_was_written(tmp_path, hopper_random_file, monkeypatch):
-    make = rebrac.make_algorithm
-
-    def poisoned(config, obs_dim, action_dim):
-        algo = make(config, obs_dim, action_dim)
-
-        def epoch(state, data):
-            state, info = algo.epoch(state, data)
-            return state, {**info, "critic_loss": info["critic_loss"] * jax.numpy.nan}
-
-        return algo._replace(epoch=epoch)
-
-    monkeypatch.setattr(rebrac, "make_algorithm", poisoned)
+    # The poisoned epoch of tests/test_training.py's divergence test (the same program: one compile): NaN in epoch 3,
+    # before the first checkpoint at epoch 4.
+    monkeypatch.setattr(rebrac, "make_algorithm", nan_after_actor_steps(rebrac.make_algorithm, 4))
     with pytest.raises(offrl.training.TrainingDiverged) as error:
-        rebrac.main(["--dataset_path", hopper_random_file, "--output_dir", str(tmp_path), "--run_name", "nan", *TINY])
+        rebrac.main(["--dataset_path", hopper_random_file, "--output_dir", str(tmp_path), "--run_name", "nan", *TINY,
+                     "--num_epochs", "4", "--eval_every", "4"])
     message = str(error.value)
-    assert "critic_loss became NaN or inf in epoch 1" in message
-    assert "No checkpoint was written before it (the first comes with the evaluation at epoch 2)" in message
+    assert "critic_loss became NaN or inf in epoch 3" in message
+    assert "No checkpoint was written before it (the first comes with the evaluation at epoch 4)" in message
     assert "stays at" not in message and not (tmp_path / "nan" / "checkpoint.msgpack").exists()
 
 

@@ -11,6 +11,7 @@ from algorithms import rebrac
 from offrl.evaluation import Evaluator
 from offrl.policies import load_policy
 from offrl.run_dir import read_checkpoint
+from tests.reference import nan_after_actor_steps
 
 TINY = ["--num_epochs", "4", "--updates_per_epoch", "4", "--eval_every", "2", "--eval_episodes", "2",
         "--num_seeds", "2", "--wandb_mode", "disabled", "--rebrac.hidden_dim", "16", "--rebrac.batch_size", "32"]
@@ -76,19 +77,7 @@ def test_resume_ends_where_an_uninterrupted_run_ends(tmp_path, hopper_random_fil
 
 
 def test_nan_loss_stops_the_run_and_keeps_the_last_good_checkpoint(tmp_path, hopper_random_file, monkeypatch):
-    make = rebrac.make_algorithm
-
-    def poisoned(config, obs_dim, action_dim):
-        algo = make(config, obs_dim, action_dim)
-
-        def epoch(state, data):
-            state, info = algo.epoch(state, data)
-            return state, {**info, "critic_loss": info["critic_loss"] * jax.numpy.where(
-                state.actor.opt_state[0].count > 4, jax.numpy.nan, 1.0)}
-
-        return algo._replace(epoch=epoch)
-
-    monkeypatch.setattr(rebrac, "make_algorithm", poisoned)
+    monkeypatch.setattr(rebrac, "make_algorithm", nan_after_actor_steps(rebrac.make_algorithm, 4))  # epoch 3
     with pytest.raises(offrl.training.TrainingDiverged, match=r"critic_loss became NaN or inf in epoch 3 .*epoch 2"):
         run(tmp_path, hopper_random_file, "nan")
     checkpoint = read_checkpoint(tmp_path / "nan" / "checkpoint.msgpack")
