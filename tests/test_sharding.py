@@ -21,25 +21,38 @@ SCRIPT = textwrap.dedent("""
     import offrl.training as training
     assert len(jax.devices()) == 4, jax.devices()
     data_file, out = sys.argv[1], sys.argv[2]
+    # One hidden layer: the programs (three of them, one per device count) compile faster, and the depth of the
+    # networks plays no part in how the seeds are split.
     tiny = ["--dataset_path", data_file, "--output_dir", out, "--num_epochs", "2", "--updates_per_epoch", "4",
             "--eval_every", "2", "--eval_episodes", "1", "--num_seeds", "4", "--wandb_mode", "disabled",
-            "--rebrac.hidden_dim", "16", "--rebrac.batch_size", "32"]
+            "--rebrac.hidden_dim", "16", "--rebrac.num_layers", "1", "--rebrac.batch_size", "32"]
     seen = []
     original = training.seed_placement
     training.seed_placement = lambda *a, **k: seen.append(original(*a, **k)) or seen[-1]
+    # The state each run's last epoch returned (the training loop's own programs, not a copy of them compiled
+    # again): the last epoch's output is never donated.
+    last_states = []
+    original_programs = training.programs
+
+    def spy_programs(*args, **kwargs):
+        init, epochs = original_programs(*args, **kwargs)
+        last_states.append(None)
+
+        def keep(fn):
+            def epoch(state, data):
+                out = fn(state, data)
+                last_states[-1] = out[0]
+                return out
+            return epoch
+
+        return init, {warm: keep(fn) for warm, fn in epochs.items()}
+
+    training.programs = spy_programs
     results = {d: rebrac.main(tiny + ["--run_name", f"d{d}", "--num_devices", str(d)]) for d in (4, 1, 2)}
     assert [p.num_devices for p in seen] == [4, 1, 2]
     assert [original(n).num_devices for n in (6, 8, 5)] == [3, 4, 1]  # automatic: the most that split evenly
     # The epoch's output state stays split: each device holds one seed's parameters.
-    from offrl.datasets import load_dataset
-    from offrl.seeds import seed_keys, vmap_seeds
-    config = rebrac.ReBRACConfig(num_seeds=4, updates_per_epoch=4, rebrac=rebrac.ReBRACParams(hidden_dim=16,
-                                                                                              batch_size=32))
-    placement = original(4)
-    algo = rebrac.make_algorithm(config, 11, 3)
-    state = jax.jit(vmap_seeds(algo.init))(placement.seeds(placement.pad(seed_keys(config))))
-    data = placement.replicated(load_dataset(dataset_path=data_file).transitions)
-    state, _ = jax.jit(vmap_seeds(algo.epoch, in_axes=(0, None)))(state, data)
+    placement, state = seen[0], last_states[0]
     # Each device holds its seed and a copy of it: no program runs a batch of one (offrl/seeds.py).
     for leaf in jax.tree.leaves(state):
         assert len(leaf.sharding.device_set) == 4 and leaf.addressable_shards[0].data.shape[0] == 2
