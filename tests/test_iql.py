@@ -199,6 +199,7 @@ def test_smoke_run_writes_finite_scores(tmp_path, hopper_random_file):
     summary = iql.main(["--dataset_path", hopper_random_file, "--output_dir", str(tmp_path), "--run_name", "iql",
                         "--num_epochs", "2", "--updates_per_epoch", "5", "--eval_every", "2", "--eval_episodes",
                         "1", "--num_seeds", "2", "--wandb_mode", "disabled", "--iql.hidden_dim", "16",
+                        "--iql.num_layers", "1",  # one hidden layer: a smaller program to compile
                         "--iql.batch_size", "32", "--iql.normalize_reward", "true"])  # on: the scale is written
     folder = tmp_path / "iql"
     scores = json.loads((folder / "final_scores.json").read_text())

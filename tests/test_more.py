@@ -11,6 +11,7 @@ WM = ["--world_model.history", "3", "--world_model.lstm_layers", "2", "--world_m
       "--world_model.vae_steps", "50", "--world_model.val_windows", "256"]
 RUN = ["--num_epochs", "2", "--updates_per_epoch", "8", "--eval_every", "1", "--eval_episodes", "1",
        "--num_seeds", "2", "--wandb_mode", "disabled", "--td3_bc.hidden_dim", "16", "--td3_bc.batch_size", "32",
+       "--td3_bc.num_layers", "1",  # one hidden layer: a smaller program to compile; the run needs no depth
        "--more.synth_every", "4", "--more.rollouts", "16", "--more.synthetic_capacity", "256",
        "--more.calibration_windows", "256"]
 

@@ -181,15 +181,20 @@ def test_sensitivity_measures_the_model_not_the_perturbation(world, scope):
     from world_model.sequences import gather_windows
 
     _, wm, spec, traj, _, _ = world
-    states, actions, pad = gather_windows(traj, jnp.arange(0, 2000, 10), spec.dynamics.history)
+    states, actions, pad = jax.jit(gather_windows, static_argnums=2)(traj, jnp.arange(0, 2000, 10),
+                                                                     spec.dynamics.history)
     hidden = zero_hidden(spec.dynamics, (states.shape[0],))
     net = spec.dynamics_net
 
     def stat(model, statistic):
         switches = VettingSwitches(sensitivity_statistic=statistic, sensitivity_scope=scope, perturbation_sigma=0.1)
-        carries = net.apply(model.dynamics_params, states, actions, pad, method=net.prefix)
-        return np.asarray(sensitivity(spec, model, states, actions, pad, hidden, carries, jax.random.PRNGKey(3),
-                                      switches))
+
+        @jax.jit  # one compile, not one per eager operation
+        def run(model, states, actions, pad, hidden):
+            carries = net.apply(model.dynamics_params, states, actions, pad, method=net.prefix)
+            return sensitivity(spec, model, states, actions, pad, hidden, carries, jax.random.PRNGKey(3), switches)
+
+        return np.asarray(run(model, states, actions, pad, hidden))
 
     ident = identity_model(wm)
     assert np.abs(stat(ident, "delta")).max() < 1e-10
@@ -207,15 +212,20 @@ def test_sensitivity_scopes_differ_only_in_what_they_perturb(world):
     from world_model.sequences import gather_windows
 
     _, wm, spec, traj, _, _ = world
-    states, actions, pad = gather_windows(traj, jnp.arange(0, 2000, 10), spec.dynamics.history)
+    states, actions, pad = jax.jit(gather_windows, static_argnums=2)(traj, jnp.arange(0, 2000, 10),
+                                                                     spec.dynamics.history)
     hidden = zero_hidden(spec.dynamics, (states.shape[0],))
     net = spec.dynamics_net
 
     def stat(scope, pad):
         switches = VettingSwitches(sensitivity_scope=scope)
-        carries = net.apply(wm.dynamics_params, states, actions, pad, method=net.prefix)
-        return np.asarray(sensitivity(spec, wm, states, actions, pad, hidden, carries, jax.random.PRNGKey(4),
-                                      switches))
+
+        @jax.jit  # one compile, not one per eager operation
+        def run(wm, states, actions, pad, hidden):
+            carries = net.apply(wm.dynamics_params, states, actions, pad, method=net.prefix)
+            return sensitivity(spec, wm, states, actions, pad, hidden, carries, jax.random.PRNGKey(4), switches)
+
+        return np.asarray(run(wm, states, actions, pad, hidden))
 
     real = stat("window", pad), stat("last", pad)
     assert not np.allclose(*real)  # the history's perturbation moves the prediction
@@ -227,6 +237,7 @@ def test_sensitivity_scopes_differ_only_in_what_they_perturb(world):
 
 TINY_RUN = ["--num_epochs", "4", "--updates_per_epoch", "8", "--eval_every", "2", "--eval_episodes", "1",
             "--num_seeds", "2", "--wandb_mode", "disabled", "--rebrac.hidden_dim", "16", "--rebrac.batch_size", "32",
+            "--rebrac.num_layers", "1",  # one hidden layer: a smaller program to compile; the run needs no depth
             "--morebrac.warmup_updates", "8", "--morebrac.synth_every", "4", "--morebrac.rollouts", "16",
             "--morebrac.synthetic_capacity", "256", "--morebrac.salient_capacity", "64",
             "--morebrac.calibration_windows", "256"]

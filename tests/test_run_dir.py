@@ -16,7 +16,8 @@ from offrl.run_dir import RunDir, RunDirError, check_resumable, read_checkpoint
 from tests.reference import nan_after_actor_steps
 
 TINY = ["--num_epochs", "2", "--updates_per_epoch", "4", "--eval_every", "2", "--eval_episodes", "1",
-        "--num_seeds", "2", "--wandb_mode", "disabled", "--rebrac.hidden_dim", "16", "--rebrac.batch_size", "32"]
+        "--num_seeds", "2", "--wandb_mode", "disabled", "--rebrac.hidden_dim", "16", "--rebrac.num_layers", "1",
+        "--rebrac.batch_size", "32"]  # one hidden layer: smaller programs, compiled faster; no test here needs depth
 
 
 @pytest.fixture(scope="module")
@@ -103,7 +104,8 @@ def test_resuming_with_another_algorithm_says_what_the_folder_holds(finished, tm
 
 
 def test_a_checkpoint_of_another_architecture_says_what_it_holds(finished):
-    config = rebrac.ReBRACConfig(rebrac=rebrac.ReBRACParams(hidden_dim=8), num_seeds=2, wandb_mode="disabled")
+    config = rebrac.ReBRACConfig(rebrac=rebrac.ReBRACParams(hidden_dim=8, num_layers=1), num_seeds=2,
+                                 wandb_mode="disabled")
     algo = rebrac.make_algorithm(config, 11, 3)
     template = jax.vmap(algo.init)(jax.random.split(jax.random.PRNGKey(0), 2))
     with pytest.raises(RunDirError, match=r"holds a rebrac state that does not fit the rebrac run asked for: \d+ of "

@@ -144,7 +144,8 @@ def test_main_smoke_run(tmp_path, hopper_random_file):
     td3_bc.main(["--config", "configs/hopper_medium.yaml", "--dataset_path", hopper_random_file,
                  "--output_dir", str(tmp_path), "--run_name", "smoke", "--num_epochs", "2", "--updates_per_epoch",
                  "4", "--eval_every", "2", "--eval_episodes", "1", "--num_seeds", "1", "--wandb_mode", "disabled",
-                 "--td3_bc.hidden_dim", "16", "--td3_bc.batch_size", "32"])
+                 "--td3_bc.hidden_dim", "16", "--td3_bc.num_layers", "1",  # one hidden layer: compiles faster
+                 "--td3_bc.batch_size", "32"])
     folder = tmp_path / "smoke"
     scores = json.loads((folder / "final_scores.json").read_text())
     assert scores["seeds"] == [0] and scores["updates"] == 8

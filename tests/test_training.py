@@ -14,7 +14,8 @@ from offrl.run_dir import read_checkpoint
 from tests.reference import nan_after_actor_steps
 
 TINY = ["--num_epochs", "4", "--updates_per_epoch", "4", "--eval_every", "2", "--eval_episodes", "2",
-        "--num_seeds", "2", "--wandb_mode", "disabled", "--rebrac.hidden_dim", "16", "--rebrac.batch_size", "32"]
+        "--num_seeds", "2", "--wandb_mode", "disabled", "--rebrac.hidden_dim", "16", "--rebrac.num_layers", "1",
+        "--rebrac.batch_size", "32"]  # one hidden layer: smaller programs, compiled faster; no test here needs depth
 
 
 def run(tmp_path, data_file, name, *extra):
