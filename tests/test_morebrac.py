@@ -1,6 +1,7 @@
 """MoReBRAC: batch composition, warm-up, synthesis and each ablation flag, and an end-to-end run."""
 
 import json
+from functools import partial
 
 import jax
 import jax.numpy as jnp
@@ -21,13 +22,13 @@ from offrl.config import TrainConfig
 from offrl.datasets import StateNormalizer, Transitions, load_dataset
 from offrl.envs import env_spec
 from offrl.replay import RingBuffer
+from tests.reference import TINY_WORLD_MODEL
 from world_model.rollouts import PolicyView, RolloutSettings, Simulator, VettingSwitches, synthesize
 from world_model.sequences import load_trajectories, make_trajectories
 from world_model.train import WorldModelConfig, world_model_for
 from world_model.vetting import Thresholds
 
-WM = {"history": 3, "lstm_layers": 2, "lstm_hidden": 16, "gru_hidden": 16, "horizon": 2, "batch_size": 64,
-      "max_epochs": 1, "steps_per_epoch": 20, "vae_hidden": 32, "vae_steps": 50, "val_windows": 256}
+WM = TINY_WORLD_MODEL  # the world model test_world_model trains too: its programs are compiled once
 
 
 def marked(n, value, obs_dim=11, act_dim=3):
@@ -36,6 +37,7 @@ def marked(n, value, obs_dim=11, act_dim=3):
     return Transitions(f(obs_dim), f(act_dim), f(), f(obs_dim), f(act_dim), f())
 
 
+@partial(jax.jit, static_argnums=(0, 1, 2))  # jitted, as the batch draws below: a compile per program, not per op
 def buffers_with(n_syn, n_sal, capacity=64):
     syn = RingBuffer.empty(capacity, 11, 3).add(marked(n_syn, 1.0), jnp.ones(n_syn, bool))
     sal = RingBuffer.empty(capacity, 11, 3).add(marked(n_sal, 2.0), jnp.ones(n_sal, bool))
@@ -46,29 +48,31 @@ def test_hybrid_batches_have_exact_counts():
     p = MoReBRACParams()
     assert batch_counts(p, 1024) == (614, 308, 102)
     state = buffers_with(10, 5)
-    rewards = hybrid_batches(jax.random.PRNGKey(0), marked(100, 0.0), state, p, 2, 1024).rewards
+    rewards = jax.jit(lambda *a: hybrid_batches(*a, p, 2, 1024))(jax.random.PRNGKey(0), marked(100, 0.0), state).rewards
     assert rewards.shape == (2, 1024)
     for row in np.asarray(rewards):
         assert [(row == v).sum() for v in (0.0, 1.0, 2.0)] == [614, 308, 102]
 
 
 def test_empty_buffers_fall_back_to_offline_rows():
-    state = MoReBRACState(None, RingBuffer.empty(8, 11, 3), RingBuffer.empty(8, 11, 3))
-    rewards = hybrid_batches(jax.random.PRNGKey(0), marked(100, 0.0), state, MoReBRACParams(), 1, 256).rewards
+    state = jax.jit(lambda: MoReBRACState(None, RingBuffer.empty(8, 11, 3), RingBuffer.empty(8, 11, 3)))()
+    rewards = jax.jit(lambda *a: hybrid_batches(*a, MoReBRACParams(), 1, 256))(jax.random.PRNGKey(0),
+                                                                                marked(100, 0.0), state).rewards
     assert float(jnp.abs(rewards).max()) == 0.0
 
 
 def test_no_prb_gives_its_share_to_the_synthetic_buffer():
     p = MoReBRACParams(use_prb=False)
     assert batch_counts(p, 1024) == (614, 410, 0)
-    rewards = np.asarray(hybrid_batches(jax.random.PRNGKey(1), marked(100, 0.0), buffers_with(10, 5), p, 1,
-                                        1024).rewards)
+    rewards = np.asarray(jax.jit(lambda *a: hybrid_batches(*a, p, 1, 1024))(jax.random.PRNGKey(1), marked(100, 0.0),
+                                                                           buffers_with(10, 5)).rewards)
     assert (rewards == 2.0).sum() == 0 and (rewards == 1.0).sum() == 410
 
 
 def test_no_hybrid_sampling_is_uniform_over_offline_and_synthetic_rows():
     state = buffers_with(60, 5, capacity=64)
-    rewards = np.asarray(uniform_batches(jax.random.PRNGKey(2), marked(40, 0.0), state, 4, 1000).rewards)
+    rewards = np.asarray(jax.jit(lambda *a: uniform_batches(*a, 4, 1000))(jax.random.PRNGKey(2), marked(40, 0.0),
+                                                                         state).rewards)
     share = (rewards == 1.0).mean()
     assert abs(share - 0.6) < 0.03 and (rewards == 2.0).sum() == 0  # 60 of 100 rows are synthetic
 

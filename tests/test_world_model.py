@@ -12,6 +12,7 @@ import pytest
 import world_model.train as wm_train
 from offrl.config import TrainConfig
 from offrl.envs import env_spec
+from tests.reference import TINY_WORLD_MODEL
 from world_model import cache, sequences
 from world_model.dynamics import DeltaStats, DynamicsSpec, init_dynamics, zero_hidden
 from world_model.model import WorldModelSpec, predict
@@ -27,8 +28,7 @@ from world_model.vetting import (
     spread,
 )
 
-TINY = {"history": 3, "lstm_layers": 2, "lstm_hidden": 16, "gru_hidden": 16, "horizon": 3, "batch_size": 64,
-        "max_epochs": 2, "steps_per_epoch": 20, "vae_hidden": 32, "vae_steps": 50, "val_windows": 256}
+TINY = TINY_WORLD_MODEL
 
 
 def flat_arrays(episode_lengths, obs_dim=2, act_dim=1, seed=0, terminal_last=None):
@@ -148,7 +148,10 @@ def toy_linear_system(n_episodes=40, length=50, seed=0):
 
 def test_multistep_training_learns_a_toy_system():
     arrays = toy_linear_system()
-    cfg = WorldModelConfig(**{**TINY, "max_epochs": 6, "steps_per_epoch": 100, "lr": 3e-3, "dropout": 0.0})
+    # Three epochs reach the bounds below with a wide margin (validation loss about 0.03 of the first training loss,
+    # R^2 above 0.99 at every step).
+    cfg = WorldModelConfig(**{**TINY, "horizon": 3, "max_epochs": 3, "steps_per_epoch": 100, "lr": 3e-3,
+                              "dropout": 0.0})
     spec_env = env_spec("hopper")
     spec_env = type(spec_env)("toy", "Toy-v0", 2, 1, 0.0, 1.0)
     _wm, _spec, report = wm_train.fit(cfg, arrays, spec_env, log=lambda *_: None)
