@@ -91,3 +91,20 @@ def nan_after_actor_steps(make_algorithm, steps: int):
         return algo._replace(epoch=epoch)
 
     return poisoned
+
+
+def interrupt_at_evaluation(monkeypatch, n: int):
+    """Make the n-th evaluation from now raise KeyboardInterrupt, as a run stopped by hand after the checkpoint of
+    the evaluation before it; returns the function that gives the evaluator back."""
+    from offrl.evaluation import Evaluator
+
+    original, calls = Evaluator.__call__, [0]
+
+    def evaluate(self, params):
+        calls[0] += 1
+        if calls[0] == n:
+            raise KeyboardInterrupt
+        return original(self, params)
+
+    monkeypatch.setattr(Evaluator, "__call__", evaluate)
+    return lambda: monkeypatch.setattr(Evaluator, "__call__", original)

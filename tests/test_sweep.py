@@ -16,10 +16,10 @@ from offrl.cli import run_main
 from offrl.config import ConfigError, load_config
 from offrl.datasets import StateNormalizer, Transitions, load_arrays
 from offrl.envs import env_spec
-from offrl.evaluation import Evaluator
 from offrl.run_dir import RunDirError
 from offrl.seeds import seed_keys
 from offrl.sweep import float_sweep, member_arrays, member_keys, settings, with_values
+from tests.reference import interrupt_at_evaluation
 from world_model.dynamics import DeltaStats, init_dynamics
 from world_model.model import WorldModel, WorldModelSpec
 from world_model.rollouts import Simulator
@@ -302,19 +302,10 @@ def test_sweep_table_has_a_row_per_setting_and_main_tables_leave_the_sweep_out(s
 def test_resume_continues_a_sweep_to_where_it_ends_uninterrupted(sweep_run, hopper_random_file, tmp_path,
                                                                  monkeypatch):
     _, full = sweep_run
-    calls = {"n": 0}
-    original = Evaluator.__call__
-
-    def interrupt_on_second_evaluation(self, params):
-        calls["n"] += 1
-        if calls["n"] == 2:
-            raise KeyboardInterrupt  # during epoch 2, after the epoch-1 checkpoint
-        return original(self, params)
-
-    monkeypatch.setattr(Evaluator, "__call__", interrupt_on_second_evaluation)
+    restore_evaluator = interrupt_at_evaluation(monkeypatch, 2)  # during epoch 2, after the epoch-1 checkpoint
     with pytest.raises(KeyboardInterrupt):
         rebrac_run(tmp_path, hopper_random_file, "cut", *GRID)
-    monkeypatch.setattr(Evaluator, "__call__", original)
+    restore_evaluator()
     cut = tmp_path / "cut"
     with pytest.raises(RunDirError, match="one setting of the sweep.*--resume"):
         rebrac.main(["--resume", str(setting_folders(cut)[0])])

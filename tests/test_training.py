@@ -8,10 +8,9 @@ import pytest
 
 import offrl.training
 from algorithms import rebrac
-from offrl.evaluation import Evaluator
 from offrl.policies import load_policy
 from offrl.run_dir import read_checkpoint
-from tests.reference import nan_after_actor_steps
+from tests.reference import interrupt_at_evaluation, nan_after_actor_steps
 
 TINY = ["--num_epochs", "4", "--updates_per_epoch", "4", "--eval_every", "2", "--eval_episodes", "2",
         "--num_seeds", "2", "--wandb_mode", "disabled", "--rebrac.hidden_dim", "16", "--rebrac.num_layers", "1",
@@ -53,19 +52,10 @@ def test_smoke_run_writes_its_outputs(tmp_path, hopper_random_file):
 
 def test_resume_ends_where_an_uninterrupted_run_ends(tmp_path, hopper_random_file, monkeypatch, full):
     full, full_folder = full
-    calls = {"n": 0}
-    original = Evaluator.__call__
-
-    def interrupt_on_second_evaluation(self, params):
-        calls["n"] += 1
-        if calls["n"] == 2:
-            raise KeyboardInterrupt  # stopped during epoch 4, after the epoch-2 checkpoint
-        return original(self, params)
-
-    monkeypatch.setattr(Evaluator, "__call__", interrupt_on_second_evaluation)
+    restore_evaluator = interrupt_at_evaluation(monkeypatch, 2)  # stopped during epoch 4, after the epoch-2 checkpoint
     with pytest.raises(KeyboardInterrupt):
         run(tmp_path, hopper_random_file, "cut")
-    monkeypatch.setattr(Evaluator, "__call__", original)
+    restore_evaluator()
     assert not (tmp_path / "cut" / "final_scores.json").exists()
     resumed = rebrac.main(["--resume", str(tmp_path / "cut")])
     assert resumed["normalized_score"]["per_seed"] == pytest.approx(full["normalized_score"]["per_seed"], rel=1e-6)
