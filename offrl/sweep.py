@@ -15,7 +15,7 @@ compiles its hyperparameters as constants, as always.
 
 Only fields that a program reads as numbers can vary between members: an algorithm's config class lists them in
 its `sweepable` ClassVar. Integers (sizes, counts, loop lengths), booleans (code switches) and strings that select
-code are refused when the config is loaded (`check_sweep`), and so is every setting that a plain config with its
+code are rejected when the config is loaded (`check_sweep`), and so is every setting that a plain config with its
 values would fail to validate. MoReBRAC's threshold strings (E_t, E_max, S_t, D_t, l_p: a number or a quantile
 "q0.95") are sweepable: each setting calibrates its thresholds on the real data and the members read them as
 arrays (algorithms/morebrac.py).
