@@ -5,11 +5,13 @@ import tempfile
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 os.environ.setdefault("WANDB_MODE", "disabled")
 # The tests' programs are tiny, so compiling them is most of the suite's time, and on the CPU most of a compile is
-# LLVM's optimisation of the generated code. Level 0 compiles several times faster. It rounds some operations
-# differently from the default level (trained parameters differ in the last bits, which training amplifies), so the
-# tests compare runs of this process with each other and with float64 references, never with numbers from a run at
-# the default level.
-CPU_COMPILE_FLAGS = "--xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true"
+# LLVM's optimisation of the generated code. Level 0 compiles several times faster, and XLA's older loop emitters
+# (`--xla_cpu_use_fusion_emitters=false`) compile these programs faster than its MLIR fusion emitters.
+# Both round some operations differently from the defaults (trained parameters differ in the last bits, which
+# training amplifies), so the tests compare runs of this process with each other and with float64 references,
+# never with numbers from a run at the default flags.
+CPU_COMPILE_FLAGS = ("--xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true "
+                     "--xla_cpu_use_fusion_emitters=false")
 os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {CPU_COMPILE_FLAGS}".strip()
 
 # One persistent compilation cache for the whole run, shared by the xdist workers (they inherit the variable from
