@@ -6,9 +6,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-# The world model of the tests that train one on the session's hopper file (tests/test_world_model.py's cache test,
-# tests/test_morebrac.py's `world`): one setting, so that the second to train compiles nothing (the programs are the
-# same, and the persistent compilation cache of tests/conftest.py holds them).
+# The world model of the tests that train one on conftest's hopper_random_file (tests/test_world_model.py's cache
+# test, tests/test_morebrac.py's `world`): one setting, so that the second to train compiles nothing (the programs
+# are the same, and the persistent compilation cache of tests/conftest.py holds them).
 TINY_WORLD_MODEL = {"history": 3, "lstm_layers": 2, "lstm_hidden": 16, "gru_hidden": 16, "horizon": 2,
                     "batch_size": 64, "max_epochs": 1, "steps_per_epoch": 20, "vae_hidden": 32, "vae_steps": 50,
                     "val_windows": 256}
