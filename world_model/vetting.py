@@ -37,16 +37,21 @@ def manifold_masks(p: jax.Array, e_t: float, e_max: float) -> tuple[jax.Array, j
     return p <= e_t, p > e_max
 
 
+def penalty_growth(p: jax.Array, k_pen: float, l_p: float) -> jax.Array:
+    """1 + K max(0, p - l_p): 1 while p <= l_p, growing linearly with p past it."""
+    return 1.0 + k_pen * jnp.maximum(0.0, p - l_p)
+
+
 def reward_penalty_factor(p: jax.Array, k_pen: float, l_p: float) -> jax.Array:
-    """1 / (1 + K max(0, p - l_p)): 1 on the manifold, smaller the further off it (the attenuation of a positive
-    reward; a negative one is multiplied by its inverse, see `penalised_reward`)."""
-    return 1.0 / (1.0 + k_pen * jnp.maximum(0.0, p - l_p))
+    """1 / penalty_growth: 1 on the manifold, smaller the further off it (the attenuation of a positive reward; a
+    negative one is multiplied by the growth instead, see `penalised_reward`)."""
+    return 1.0 / penalty_growth(p, k_pen, l_p)
 
 
 def penalised_reward(rewards: jax.Array, p: jax.Array, k_pen: float, l_p: float) -> jax.Array:
-    """R / (1 + x) for R >= 0, R * (1 + x) for R < 0, x = K max(0, p - l_p): never above R, and non-increasing in p
-    for either sign; R itself while p <= l_p."""
-    growth = 1.0 + k_pen * jnp.maximum(0.0, p - l_p)
+    """R / g for R >= 0, R * g for R < 0, g = penalty_growth: never above R, and non-increasing in p for either
+    sign; R itself while p <= l_p."""
+    growth = penalty_growth(p, k_pen, l_p)
     return jnp.where(rewards >= 0, rewards / growth, rewards * growth)
 
 
