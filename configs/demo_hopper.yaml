@@ -12,6 +12,7 @@ wandb_mode: offline
 
 rebrac:
   batch_size: 256
+  hidden_dim: 128  # half the default width: a single seed trains beside a copy of itself (offrl/seeds.py)
   actor_bc_coef: 0.001  # CORL's hopper-random betas (configs/offline/rebrac/hopper/random_v2.yaml)
   critic_bc_coef: 0.01
 
