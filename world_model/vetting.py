@@ -43,7 +43,7 @@ def penalty_growth(p: jax.Array, k_pen: float, l_p: float) -> jax.Array:
 
 
 def reward_penalty_factor(p: jax.Array, k_pen: float, l_p: float) -> jax.Array:
-    """1 / penalty_growth: 1 on the manifold, smaller the further off it (the attenuation of a positive reward; a
+    """1 / penalty_growth: 1 while p <= l_p, smaller the further past it (the attenuation of a positive reward; a
     negative one is multiplied by the growth instead, see `penalised_reward`)."""
     return 1.0 / penalty_growth(p, k_pen, l_p)
 
