@@ -1,10 +1,15 @@
 """Helpers shared by the test files: numpy forward passes of offrl.networks from parameter dicts (the references that
-the loss tests compare against), a tree comparison, and small made-up data sets."""
+the loss tests compare against), a tree comparison, small made-up data sets, a jitted window gather, and the
+poisoned epochs and interruptions of the divergence and resume tests."""
+
+from functools import partial
 
 import h5py
 import jax
 import jax.numpy as jnp
 import numpy as np
+
+from world_model.sequences import gather_windows
 
 # The world model of the tests that train one on conftest's hopper_random_file (tests/test_world_model.py's cache
 # test, tests/test_morebrac.py's `world`): one setting, so that the second to train compiles nothing (the programs
@@ -12,6 +17,12 @@ import numpy as np
 TINY_WORLD_MODEL = {"history": 3, "lstm_layers": 2, "lstm_hidden": 16, "gru_hidden": 16, "horizon": 2,
                     "batch_size": 64, "max_epochs": 1, "steps_per_epoch": 20, "vae_hidden": 32, "vae_steps": 50,
                     "val_windows": 256}
+
+
+@partial(jax.jit, static_argnums=2)
+def windows_at(traj, rows, history: int):
+    """`world_model.sequences.gather_windows`, jitted: one compile per shape instead of one per eager operation."""
+    return gather_windows(traj, rows, history)
 
 
 def np_mlp(mlp, x, layer_norm=False):

@@ -22,8 +22,9 @@ from offrl.config import TrainConfig
 from offrl.datasets import StateNormalizer, Transitions, load_dataset
 from offrl.envs import env_spec
 from offrl.replay import RingBuffer
-from tests.reference import TINY_WORLD_MODEL
-from world_model.rollouts import PolicyView, RolloutSettings, Simulator, VettingSwitches, synthesize
+from tests.reference import TINY_WORLD_MODEL, windows_at
+from world_model.dynamics import zero_hidden
+from world_model.rollouts import PolicyView, RolloutSettings, Simulator, VettingSwitches, sensitivity, synthesize
 from world_model.sequences import load_trajectories, make_trajectories
 from world_model.train import WorldModelConfig, world_model_for
 from world_model.vetting import Thresholds
@@ -176,29 +177,36 @@ def identity_model(wm):
     return wm._replace(dynamics_params={**wm.dynamics_params, "params": inner}, stats=stats)
 
 
+def real_windows(world):
+    """(states, actions, pad, hidden) of every 10th window of the world's trajectories, with zero GRU states."""
+    _, _, spec, traj, _, _ = world
+    states, actions, pad = windows_at(traj, jnp.arange(0, 2000, 10), spec.dynamics.history)
+    return states, actions, pad, zero_hidden(spec.dynamics, (states.shape[0],))
+
+
+def window_sensitivity(spec, model, windows, seed, switches):
+    """`world_model.rollouts.sensitivity` of each window (PRNGKey(seed)), in one jitted call: one compile, not one
+    per eager operation."""
+    net = spec.dynamics_net
+
+    @jax.jit
+    def run(model, states, actions, pad, hidden):
+        carries = net.apply(model.dynamics_params, states, actions, pad, method=net.prefix)
+        return sensitivity(spec, model, states, actions, pad, hidden, carries, jax.random.PRNGKey(seed), switches)
+
+    return np.asarray(run(model, *windows))
+
+
 @pytest.mark.parametrize("scope", ["window", "last"])
 def test_sensitivity_measures_the_model_not_the_perturbation(world, scope):
     """An identity model scores 0 on the default statistic (the predicted change) in either scope; the literal
     statistic (the variance of s' = s_pert + delta) scores the perturbation's own variance, sigma^2."""
-    from world_model.dynamics import zero_hidden
-    from world_model.rollouts import sensitivity
-    from world_model.sequences import gather_windows
-
-    _, wm, spec, traj, _, _ = world
-    states, actions, pad = jax.jit(gather_windows, static_argnums=2)(traj, jnp.arange(0, 2000, 10),
-                                                                     spec.dynamics.history)
-    hidden = zero_hidden(spec.dynamics, (states.shape[0],))
-    net = spec.dynamics_net
+    _, wm, spec, _, _, _ = world
+    windows = real_windows(world)
 
     def stat(model, statistic):
-        switches = VettingSwitches(sensitivity_statistic=statistic, sensitivity_scope=scope, perturbation_sigma=0.1)
-
-        @jax.jit  # one compile, not one per eager operation
-        def run(model, states, actions, pad, hidden):
-            carries = net.apply(model.dynamics_params, states, actions, pad, method=net.prefix)
-            return sensitivity(spec, model, states, actions, pad, hidden, carries, jax.random.PRNGKey(3), switches)
-
-        return np.asarray(run(model, states, actions, pad, hidden))
+        return window_sensitivity(spec, model, windows, 3, VettingSwitches(
+            sensitivity_statistic=statistic, sensitivity_scope=scope, perturbation_sigma=0.1))
 
     ident = identity_model(wm)
     assert np.abs(stat(ident, "delta")).max() < 1e-10
@@ -211,25 +219,11 @@ def test_sensitivity_measures_the_model_not_the_perturbation(world, scope):
 def test_sensitivity_scopes_differ_only_in_what_they_perturb(world):
     """"window" perturbs every real position, "last" only the current one: on windows whose history is padding
     both perturb the same inputs and agree in distribution; on real windows the history's perturbation counts."""
-    from world_model.dynamics import zero_hidden
-    from world_model.rollouts import sensitivity
-    from world_model.sequences import gather_windows
-
-    _, wm, spec, traj, _, _ = world
-    states, actions, pad = jax.jit(gather_windows, static_argnums=2)(traj, jnp.arange(0, 2000, 10),
-                                                                     spec.dynamics.history)
-    hidden = zero_hidden(spec.dynamics, (states.shape[0],))
-    net = spec.dynamics_net
+    _, wm, spec, _, _, _ = world
+    states, actions, pad, hidden = real_windows(world)
 
     def stat(scope, pad):
-        switches = VettingSwitches(sensitivity_scope=scope)
-
-        @jax.jit  # one compile, not one per eager operation
-        def run(wm, states, actions, pad, hidden):
-            carries = net.apply(wm.dynamics_params, states, actions, pad, method=net.prefix)
-            return sensitivity(spec, wm, states, actions, pad, hidden, carries, jax.random.PRNGKey(4), switches)
-
-        return np.asarray(run(wm, states, actions, pad, hidden))
+        return window_sensitivity(spec, wm, (states, actions, pad, hidden), 4, VettingSwitches(sensitivity_scope=scope))
 
     real = stat("window", pad), stat("last", pad)
     assert not np.allclose(*real)  # the history's perturbation moves the prediction

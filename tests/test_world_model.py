@@ -12,7 +12,7 @@ import pytest
 import world_model.train as wm_train
 from offrl.config import TrainConfig
 from offrl.envs import env_spec
-from tests.reference import TINY_WORLD_MODEL
+from tests.reference import TINY_WORLD_MODEL, windows_at
 from world_model import cache, sequences
 from world_model.dynamics import DeltaStats, DynamicsSpec, init_dynamics, zero_hidden
 from world_model.model import WorldModelSpec, predict
@@ -78,7 +78,7 @@ def test_dynamics_shapes_and_horizon_masks():
     arrays = flat_arrays([4, 6])
     traj = make_trajectories(arrays, np.zeros(2, np.float32), np.ones(2, np.float32))
     model, params = init_dynamics(spec.dynamics, jax.random.PRNGKey(0))
-    states, actions, pad = jax.jit(gather_windows, static_argnums=2)(traj, jnp.array([0, 1]), 3)
+    states, actions, pad = windows_at(traj, jnp.array([0, 1]), 3)
     pred = jax.jit(model.apply)(params, states, actions, pad, zero_hidden(spec.dynamics, (2,)))
     assert pred.delta.shape == (2, 2) and pred.reward.shape == (2,) and pred.hidden.shape == (2, 16)
     stats = DeltaStats(jnp.zeros(2), jnp.ones(2), jnp.zeros(()), jnp.ones(()))
@@ -119,7 +119,7 @@ def test_lstm_only_simulator_has_no_gru_and_carries_no_state():
     assert "gru" not in params["params"] and "gru" in init_dynamics(tiny_spec().dynamics, jax.random.PRNGKey(0))[1][
         "params"]
     params = jax.tree.map(lambda x: x + 0.1, params)  # move the zero-initialised head
-    states, actions, pad = jax.jit(gather_windows, static_argnums=2)(traj, jnp.array([1, 4]), 3)
+    states, actions, pad = windows_at(traj, jnp.array([1, 4]), 3)
     apply = jax.jit(model.apply)
     a = apply(params, states, actions, pad, zero_hidden(spec, (2,)))
     b = apply(params, states, actions, pad, jnp.ones((2, 16)))
@@ -169,7 +169,7 @@ def test_mc_dropout_varies_only_with_dropout_on():
         spec = tiny_spec(dropout=rate)
         model, params = init_dynamics(spec.dynamics, jax.random.PRNGKey(0))
         params = jax.tree.map(lambda x: x + 0.1, params)  # move the zero-initialised head
-        states, actions, pad = jax.jit(gather_windows, static_argnums=2)(traj, jnp.arange(8), 3)
+        states, actions, pad = windows_at(traj, jnp.arange(8), 3)
         h = zero_hidden(spec.dynamics, (8,))
         passes = jax.jit(lambda params, states, actions, pad, h, model=model: jnp.stack([model.apply(
             params, states, actions, pad, h, deterministic=False, rngs={"dropout": jax.random.PRNGKey(k)}).delta
