@@ -1,12 +1,19 @@
 """ReBRAC training speed: updates per second on a 1M-transition dataset for 1, 10, 30 and 100 vmapped seeds.
 
     python bench/rebrac_speed.py [--seeds 1 10 30 100] [--epochs 3] [--size 1000000] [--unroll 1 4] [--baseline]
+    python bench/rebrac_speed.py --cost [--seeds 1 10 100]     # XLA's FLOP and byte counts per seed-update
 
 Runs on JAX's default backend (the GPU when there is one; JAX_PLATFORMS=cpu forces the CPU). Each row times whole
 jitted epochs of 1000 updates after one warm-up epoch, excluding evaluation. `--baseline` also times, in the same
 process, an epoch with CORL's loop structure (a fori_loop with a per-update lax.cond between the full and the
 critic-only update) over the same networks and losses, so the gain from the scan structure is a ratio measured on
 the same card. Speed does not depend on the data's values, so the dataset is random with hopper's shapes.
+
+`--cost` prints, instead of timing, the compiled program's own count (`cost_analysis()` of the backend it runs
+on) of FLOPs and bytes accessed per seed-update. It compiles an epoch of one group of policy_freq updates, because
+XLA counts a loop's body once whatever its trip count. Multiplied by a measured seed-updates/s, these say how
+close a run comes to the card's compute and memory rates; the byte count is that of the compiler's own fusions,
+an estimate of memory traffic, not a measurement of it.
 """
 
 import argparse
@@ -19,6 +26,7 @@ from timing import time_epochs
 from algorithms.rebrac import ActorCritic, ReBRACParams, make_epoch
 from offrl.datasets import Transitions
 from offrl.replay import sample_uniform
+from offrl.seeds import padded_rows, vmap_seeds
 
 OBS_DIM, ACTION_DIM = 11, 3
 
@@ -58,6 +66,17 @@ def corl_style_epoch(ac: ActorCritic, updates: int):
     return epoch
 
 
+def cost_per_seed_update(ac: ActorCritic, seeds: int, data: Transitions) -> dict[str, float]:
+    """XLA's FLOP and byte counts per update and per row of the seed axis of `seeds` vmapped seeds (a single seed
+    runs beside its copy, as training runs it, so it costs two rows)."""
+    keys = jax.vmap(jax.random.PRNGKey)(jnp.arange(seeds))[padded_rows(seeds)]
+    state = jax.jit(vmap_seeds(lambda k: ac.init(k, OBS_DIM, ACTION_DIM)))(keys)
+    group = make_epoch(ac, ac.p.policy_freq)
+    cost = jax.jit(vmap_seeds(group, in_axes=(0, None))).lower(state, data).compile().cost_analysis()
+    cost = cost[0] if isinstance(cost, list) else cost
+    return {name: cost[name] / (len(keys) * ac.p.policy_freq) for name in ("flops", "bytes accessed")}
+
+
 def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--seeds", type=int, nargs="+", default=[1, 10, 30, 100])
@@ -67,12 +86,20 @@ def main() -> None:
     parser.add_argument("--batch_size", type=int, default=1024)
     parser.add_argument("--unroll", type=int, nargs="+", default=[1])
     parser.add_argument("--baseline", action="store_true")
+    parser.add_argument("--cost", action="store_true", help="print XLA's FLOPs and bytes per seed-update, no timing")
     args = parser.parse_args()
     device = jax.devices()[0]
     print(f"device: {device.platform} {device.device_kind}; jax {jax.__version__}; dataset {args.size} "
           f"transitions; batch {args.batch_size}; {args.updates} updates per epoch; {args.epochs} timed epochs")
     data = random_dataset(args.size)
     ac = ActorCritic.create(ReBRACParams(batch_size=args.batch_size), ACTION_DIM)
+    if args.cost:
+        print("| seeds | GFLOP per seed-update | MB accessed per seed-update |")
+        print("|---|---|---|")
+        for seeds in args.seeds:
+            cost = cost_per_seed_update(ac, seeds, data)
+            print(f"| {seeds} | {cost['flops'] / 1e9:.3f} | {cost['bytes accessed'] / 1e6:.1f} |", flush=True)
+        return
     variants = [(f"scan, unroll {u}", make_epoch(ac, args.updates, u)) for u in args.unroll]
     if args.baseline:
         variants.append(("CORL-style fori_loop + lax.cond", corl_style_epoch(ac, args.updates)))
