@@ -2,6 +2,7 @@
 
     python bench/morebrac_speed.py --config configs/hopper_medium.yaml --dataset_path data/hopper_medium.hdf5 \
         [--epochs 5] [--rollouts 10000 50000] [any morebrac.py override, e.g. --num_seeds 3]
+    python bench/morebrac_speed.py --cost --env hopper [overrides]    # XLA's FLOP counts, no data, no timing
 
 The world model comes from the config's `world_model` section (trained first if it is not cached). Both
 algorithms run `--epochs` timed jitted epochs after one warm-up epoch that compiles, with the same seeds,
@@ -9,6 +10,12 @@ updates per epoch and batch size, evaluation excluded; MoReBRAC's epochs are hyb
 Synthesis alone is then timed for each `--rollouts` count and each sensitivity scope in `--scopes` (the whole
 window perturbed, the default, or only the current (s, a)): candidates are the live (s, a) pairs that were vetted,
 so rollouts cut short by termination or truncation count only their live steps.
+
+`--cost` needs no dataset and trains nothing: it compiles one vetting step (`candidate_statistics`) per
+sensitivity scope for freshly initialised world-model weights of the config's sizes (FLOPs do not depend on the
+weights) and one ReBRAC update, and prints XLA's FLOP counts (`cost_analysis()` of the backend it runs on): per
+candidate, per update, and a hybrid epoch's synthesis (rollouts x rollout_length candidates every synth_every
+updates) as a multiple of its updates. The encoder has no loops, so the count covers every cell.
 """
 
 import argparse
@@ -16,17 +23,50 @@ import dataclasses
 import time
 
 import jax
+import jax.numpy as jnp
 import numpy as np
+from rebrac_speed import cost_per_seed_update, random_dataset
 from timing import time_epochs
 
 from algorithms import morebrac, rebrac
 from offrl.config import load_config
 from offrl.datasets import load_arrays
+from offrl.envs import env_spec
 from offrl.seeds import seed_keys
 from offrl.training import load_training_data
-from world_model.rollouts import PolicyView, Simulator, synthesize
+from world_model.dynamics import DeltaStats, init_dynamics, zero_hidden
+from world_model.model import WorldModel, WorldModelSpec
+from world_model.rollouts import PolicyView, Simulator, candidate_statistics, synthesize
 from world_model.sequences import make_trajectories, trajectory_arrays
-from world_model.train import world_model_for
+from world_model.train import dynamics_spec, world_model_for
+
+COST_CANDIDATES = 1024  # candidates per compiled vetting step: the count per candidate does not depend on it
+
+
+def print_costs(config: morebrac.MoReBRACConfig, scopes: list[str]) -> None:
+    """XLA's FLOPs per vetted candidate for each sensitivity scope, per ReBRAC update, and their ratio per epoch."""
+    env, p, cfg = env_spec(config.env), config.morebrac, config.world_model
+    spec = WorldModelSpec(dynamics_spec(cfg, env.obs_dim, env.action_dim), cfg.vae_hidden)
+    key = jax.random.PRNGKey(0)
+    zero = jnp.zeros(env.obs_dim)
+    wm = WorldModel(init_dynamics(spec.dynamics, key)[1],
+                    spec.vae_net.init(key, jnp.zeros((1, env.obs_dim + env.action_dim))), zero, zero + 1,
+                    DeltaStats(zero, zero + 1, zero[0], zero[0] + 1))
+    b, n = COST_CANDIDATES, spec.dynamics.history
+    window = (jnp.zeros((b, n, env.obs_dim)), jnp.zeros((b, n, env.action_dim)), jnp.zeros((b, n)),
+              zero_hidden(spec.dynamics, (b,)), key)
+    ac = rebrac.ActorCritic.create(config.rebrac, env.action_dim)
+    update = cost_per_seed_update(ac, 1, random_dataset(10 * config.rebrac.batch_size))["flops"]
+    print(f"one ReBRAC update: {update / 1e9:.3f} GFLOP (batch {config.rebrac.batch_size}); synthesis: "
+          f"{p.rollouts} rollouts x {p.rollout_length} steps every {p.synth_every} updates")
+    print("| sensitivity scope | MFLOP per candidate | synthesis per hybrid epoch, in updates' FLOPs |\n|---|---|---|")
+    for scope in scopes:
+        switches = dataclasses.replace(morebrac.vetting_switches(p), sensitivity_scope=scope)
+        step = jax.jit(lambda wm, *w, switches=switches: candidate_statistics(spec, wm, *w, switches))
+        cost = step.lower(wm, *window).compile().cost_analysis()
+        per_candidate = (cost[0] if isinstance(cost, list) else cost)["flops"] / b
+        ratio = p.rollouts * p.rollout_length * per_candidate / (p.synth_every * update)
+        print(f"| {scope} | {per_candidate / 1e6:.1f} | {ratio:.2f}x |", flush=True)
 
 
 def main() -> None:
@@ -34,8 +74,11 @@ def main() -> None:
     parser.add_argument("--epochs", type=int, default=5)
     parser.add_argument("--rollouts", type=int, nargs="+", default=[10_000, 50_000])
     parser.add_argument("--scopes", nargs="+", default=["window", "last"], choices=["window", "last"])
+    parser.add_argument("--cost", action="store_true", help="print XLA's FLOP counts instead of timing")
     args, rest = parser.parse_known_args()
     config = load_config(morebrac.MoReBRACConfig, ("rebrac", "morebrac", "world_model"), rest, starts_run=False)
+    if args.cost:
+        return print_costs(config, args.scopes)
     loaded = load_arrays(config.dataset, config.dataset_path, config.env)
     wm, wm_spec, _report, _ = world_model_for(config, config.world_model, loaded=loaded)
     dataset, normalizer, offline = load_training_data(config, loaded)
