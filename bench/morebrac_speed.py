@@ -56,7 +56,8 @@ def print_costs(config: morebrac.MoReBRACConfig, scopes: list[str]) -> None:
     window = (jnp.zeros((b, n, env.obs_dim)), jnp.zeros((b, n, env.action_dim)), jnp.zeros((b, n)),
               zero_hidden(spec.dynamics, (b,)), key)
     ac = rebrac.ActorCritic.create(config.rebrac, env.action_dim)
-    update = cost_per_seed_update(ac, 1, random_dataset(10 * config.rebrac.batch_size))["flops"]
+    data = random_dataset(10 * config.rebrac.batch_size, env.obs_dim, env.action_dim)
+    update = cost_per_seed_update(ac, 1, data)["flops"]
     print(f"one ReBRAC update: {update / 1e9:.3f} GFLOP (batch {config.rebrac.batch_size}); synthesis: "
           f"{p.rollouts} rollouts x {p.rollout_length} steps every {p.synth_every} updates")
     print("| sensitivity scope | MFLOP per candidate | synthesis per hybrid epoch, in updates' FLOPs |\n|---|---|---|")

@@ -31,10 +31,10 @@ from offrl.seeds import padded_rows, vmap_seeds
 OBS_DIM, ACTION_DIM = 11, 3
 
 
-def random_dataset(size: int) -> Transitions:
+def random_dataset(size: int, obs_dim: int = OBS_DIM, action_dim: int = ACTION_DIM) -> Transitions:
     rng = np.random.default_rng(0)
-    obs = rng.standard_normal((size, OBS_DIM), np.float32)
-    act = rng.uniform(-1, 1, (size, ACTION_DIM)).astype(np.float32)
+    obs = rng.standard_normal((size, obs_dim), np.float32)
+    act = rng.uniform(-1, 1, (size, action_dim)).astype(np.float32)
     return jax.device_put(Transitions(obs, act, rng.standard_normal(size, np.float32), obs[::-1].copy(),
                                       act[::-1].copy(), (rng.random(size) < 0.01).astype(np.float32)))
 
@@ -70,7 +70,8 @@ def cost_per_seed_update(ac: ActorCritic, seeds: int, data: Transitions) -> dict
     """XLA's FLOP and byte counts per update and per row of the seed axis of `seeds` vmapped seeds (a single seed
     runs beside its copy, as training runs it, so it costs two rows)."""
     keys = jax.vmap(jax.random.PRNGKey)(jnp.arange(seeds))[padded_rows(seeds)]
-    state = jax.jit(vmap_seeds(lambda k: ac.init(k, OBS_DIM, ACTION_DIM)))(keys)
+    obs_dim, action_dim = data.observations.shape[-1], data.actions.shape[-1]
+    state = jax.jit(vmap_seeds(lambda k: ac.init(k, obs_dim, action_dim)))(keys)
     group = make_epoch(ac, ac.p.policy_freq)
     cost = jax.jit(vmap_seeds(group, in_axes=(0, None))).lower(state, data).compile().cost_analysis()
     cost = cost[0] if isinstance(cost, list) else cost
