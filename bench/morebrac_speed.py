@@ -26,7 +26,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from rebrac_speed import cost_per_seed_update, random_dataset
-from timing import time_epochs
+from timing import compiled_cost, time_epochs
 
 from algorithms import morebrac, rebrac
 from offrl.config import load_config
@@ -34,8 +34,8 @@ from offrl.datasets import load_arrays
 from offrl.envs import env_spec
 from offrl.seeds import seed_keys
 from offrl.training import load_training_data
-from world_model.dynamics import DeltaStats, init_dynamics, zero_hidden
-from world_model.model import WorldModel, WorldModelSpec
+from world_model.dynamics import zero_hidden
+from world_model.model import WorldModelSpec, initial_world_model
 from world_model.rollouts import PolicyView, Simulator, candidate_statistics, synthesize
 from world_model.sequences import make_trajectories, trajectory_arrays
 from world_model.train import dynamics_spec, world_model_for
@@ -47,14 +47,10 @@ def print_costs(config: morebrac.MoReBRACConfig, scopes: list[str]) -> None:
     """XLA's FLOPs per vetted candidate for each sensitivity scope, per ReBRAC update, and their ratio per epoch."""
     env, p, cfg = env_spec(config.env), config.morebrac, config.world_model
     spec = WorldModelSpec(dynamics_spec(cfg, env.obs_dim, env.action_dim), cfg.vae_hidden)
-    key = jax.random.PRNGKey(0)
-    zero = jnp.zeros(env.obs_dim)
-    wm = WorldModel(init_dynamics(spec.dynamics, key)[1],
-                    spec.vae_net.init(key, jnp.zeros((1, env.obs_dim + env.action_dim))), zero, zero + 1,
-                    DeltaStats(zero, zero + 1, zero[0], zero[0] + 1))
+    wm = initial_world_model(spec)
     b, n = COST_CANDIDATES, spec.dynamics.history
     window = (jnp.zeros((b, n, env.obs_dim)), jnp.zeros((b, n, env.action_dim)), jnp.zeros((b, n)),
-              zero_hidden(spec.dynamics, (b,)), key)
+              zero_hidden(spec.dynamics, (b,)), jax.random.PRNGKey(0))
     ac = rebrac.ActorCritic.create(config.rebrac, env.action_dim)
     data = random_dataset(10 * config.rebrac.batch_size, env.obs_dim, env.action_dim)
     update = cost_per_seed_update(ac, 1, data)["flops"]
@@ -64,8 +60,7 @@ def print_costs(config: morebrac.MoReBRACConfig, scopes: list[str]) -> None:
     for scope in scopes:
         switches = dataclasses.replace(morebrac.vetting_switches(p), sensitivity_scope=scope)
         step = jax.jit(lambda wm, *w, switches=switches: candidate_statistics(spec, wm, *w, switches))
-        cost = step.lower(wm, *window).compile().cost_analysis()
-        per_candidate = (cost[0] if isinstance(cost, list) else cost)["flops"] / b
+        per_candidate = compiled_cost(step.lower(wm, *window))["flops"] / b
         ratio = p.rollouts * p.rollout_length * per_candidate / (p.synth_every * update)
         print(f"| {scope} | {per_candidate / 1e6:.1f} | {ratio:.2f}x |", flush=True)
 

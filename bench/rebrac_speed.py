@@ -21,7 +21,7 @@ import argparse
 import jax
 import jax.numpy as jnp
 import numpy as np
-from timing import time_epochs
+from timing import compiled_cost, time_epochs
 
 from algorithms.rebrac import ActorCritic, ReBRACParams, make_epoch
 from offrl.datasets import Transitions
@@ -73,8 +73,7 @@ def cost_per_seed_update(ac: ActorCritic, seeds: int, data: Transitions) -> dict
     obs_dim, action_dim = data.observations.shape[-1], data.actions.shape[-1]
     state = jax.jit(vmap_seeds(lambda k: ac.init(k, obs_dim, action_dim)))(keys)
     group = make_epoch(ac, ac.p.policy_freq)
-    cost = jax.jit(vmap_seeds(group, in_axes=(0, None))).lower(state, data).compile().cost_analysis()
-    cost = cost[0] if isinstance(cost, list) else cost
+    cost = compiled_cost(jax.jit(vmap_seeds(group, in_axes=(0, None))).lower(state, data))
     return {name: cost[name] / (len(keys) * ac.p.policy_freq) for name in ("flops", "bytes accessed")}
 
 

@@ -27,3 +27,10 @@ def time_epochs(init, epoch, keys, data, epochs: int) -> float:
         state, info = fn(state, data)
     jax.block_until_ready(info)
     return (time.perf_counter() - tic) / epochs
+
+
+def compiled_cost(lowered) -> dict[str, float]:
+    """XLA's own counts (FLOPs, bytes accessed, ...) of a lowered program, compiled for the default backend. XLA
+    counts a loop's body once, whatever its trip count."""
+    cost = lowered.compile().cost_analysis()
+    return cost[0] if isinstance(cost, list) else cost  # a list of one dict in some JAX versions

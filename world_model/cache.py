@@ -21,13 +21,11 @@ import os
 from pathlib import Path
 
 import flax.serialization
-import jax
-import jax.numpy as jnp
 import numpy as np
 
-from world_model.dynamics import DeltaStats, DynamicsSpec, init_dynamics
+from world_model.dynamics import DynamicsSpec
 from world_model.lstm import resolve_schedule, stack_cell_params
-from world_model.model import WorldModel, WorldModelSpec
+from world_model.model import WorldModel, WorldModelSpec, initial_world_model
 
 # Settings that do not change the trained model: where it is cached, and the order of the LSTM's operations.
 NOT_FINGERPRINTED = ("cache_dir", "lstm_schedule")
@@ -80,13 +78,8 @@ def load(folder: Path, lstm_schedule: str = "layers") -> tuple[WorldModel, World
     raw = json.loads((folder / "spec.json").read_text())
     dynamics = {k: v for k, v in raw.pop("dynamics").items() if k != "lstm_schedule"}
     spec = WorldModelSpec(DynamicsSpec(**dynamics, lstm_schedule=lstm_schedule), **raw)
-    _, dyn = init_dynamics(spec.dynamics, jax.random.PRNGKey(0))
-    vae = spec.vae_net.init(jax.random.PRNGKey(0), jnp.zeros((1, spec.vae_net.input_dim)))
-    d = spec.dynamics
-    template = WorldModel(dyn, vae, jnp.zeros(d.obs_dim), jnp.zeros(d.obs_dim),
-                          DeltaStats(jnp.zeros(d.obs_dim), jnp.zeros(d.obs_dim), jnp.zeros(()), jnp.zeros(())))
     state = flax.serialization.msgpack_restore((folder / "model.msgpack").read_bytes())
     # A model cached in the per-cell layout (one OptimizedLSTMCell per layer) loads too: the same numbers.
-    state["dynamics_params"] = stack_cell_params(state["dynamics_params"], d.lstm_layers)
-    wm = flax.serialization.from_state_dict(template, state)
+    state["dynamics_params"] = stack_cell_params(state["dynamics_params"], spec.dynamics.lstm_layers)
+    wm = flax.serialization.from_state_dict(initial_world_model(spec), state)
     return wm, spec, json.loads((folder / "report.json").read_text())

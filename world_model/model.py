@@ -8,7 +8,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from world_model.dynamics import DeltaStats, Dynamics, DynamicsSpec, Prediction
+from world_model.dynamics import DeltaStats, Dynamics, DynamicsSpec, Prediction, init_dynamics
 from world_model.vae import VAE, negative_elbo
 
 
@@ -47,6 +47,15 @@ class WorldModel(NamedTuple):
 
     def denormalize(self, state):
         return state * self.state_std + self.state_mean
+
+
+def initial_world_model(spec: WorldModelSpec) -> WorldModel:
+    """Freshly initialised weights of `spec`'s sizes (PRNGKey(0)) and zero statistics: the template a saved model is
+    restored into, and a stand-in where only shapes matter (compiling, counting FLOPs)."""
+    d, key = spec.dynamics, jax.random.PRNGKey(0)
+    zeros = jnp.zeros(d.obs_dim)
+    return WorldModel(init_dynamics(d, key)[1], spec.vae_net.init(key, jnp.zeros((1, spec.vae_net.input_dim))),
+                      zeros, zeros, DeltaStats(zeros, zeros, jnp.zeros(()), jnp.zeros(())))
 
 
 def score(spec: WorldModelSpec, wm: WorldModel, state, action) -> jax.Array:
