@@ -1,0 +1,153 @@
+"""One hidden layer of ReBRAC's critic ensemble (Dense, ReLU, LayerNorm), XLA's kernels against one Pallas kernel.
+
+    python bench/fused_layer.py [--members 2 20 200] [--batch 1024] [--width 256] [--layers 200]
+    python bench/fused_layer.py --check        # the Pallas kernel against the XLA layer (interpret mode off a GPU)
+
+The question it answers is the one the ReBRAC profile leaves open (docs/benchmarks.md): an update is about 100
+small kernels, and fusing each layer's GEMM, bias, ReLU and LayerNorm into one kernel would cut that to about 30,
+but whether that makes an update faster depends on how long the fused kernel takes against the kernels it
+replaces. This times the forward pass of one layer only; the backward pass and the optimiser are not fused here.
+
+Each row runs `--layers` layers one after the other in a `lax.scan` (each layer's output is the next one's input,
+so nothing overlaps) for `--members` critics (2 critics x seeds) and reports µs per layer. The layers share one set
+of parameters: the time of a layer does not depend on their values. The Pallas kernel computes a block of rows of
+one member per program: the GEMM over the input width in chunks of 32 (a whole 256 x 256 float32 weight block
+would not fit a GPU's shared memory), then bias, ReLU and LayerNorm on the rows it holds. On a GPU it is compiled
+with Triton; elsewhere it runs in Pallas's interpret mode, which only checks that it computes the same thing.
+"""
+
+import argparse
+import time
+from functools import partial
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.experimental import pallas as pl
+
+EPS = 1e-6  # flax.linen.LayerNorm's default, as offrl.networks.MLP uses it
+
+
+def xla_layer(x, kernel, bias, scale, offset):
+    """[M, B, K] -> [M, B, N]: per member relu(x W + b), then LayerNorm, as offrl.networks.MLP's hidden layer."""
+    h = jax.nn.relu(jnp.einsum("mbk,mkn->mbn", x, kernel) + bias[:, None])
+    mean = h.mean(-1, keepdims=True)
+    var = ((h - mean) ** 2).mean(-1, keepdims=True)
+    return (h - mean) * jax.lax.rsqrt(var + EPS) * scale[:, None] + offset[:, None]
+
+
+def _fused_kernel(x_ref, w_ref, b_ref, s_ref, o_ref, y_ref, *, chunk: int):
+    width_in = x_ref.shape[-1]
+
+    def gemm_chunk(i, acc):
+        cols = pl.ds(i * chunk, chunk)
+        return acc + jnp.dot(x_ref[0, :, cols], w_ref[0, cols, :], preferred_element_type=jnp.float32)
+
+    acc = jnp.zeros(y_ref.shape[1:], jnp.float32)
+    acc = jax.lax.fori_loop(0, width_in // chunk, gemm_chunk, acc)
+    h = jnp.maximum(acc + b_ref[0], 0.0)
+    mean = jnp.mean(h, axis=-1, keepdims=True)
+    var = jnp.mean((h - mean) ** 2, axis=-1, keepdims=True)
+    y_ref[0] = (h - mean) * jax.lax.rsqrt(var + EPS) * s_ref[0] + o_ref[0]
+
+
+@partial(jax.jit, static_argnames=("block_rows", "chunk", "interpret"))
+def fused_layer(x, kernel, bias, scale, offset, block_rows: int = 32, chunk: int = 32, interpret: bool = False):
+    """xla_layer as one Pallas kernel; grid: (member, block of `block_rows` rows)."""
+    members, batch, width_in = x.shape
+    width = kernel.shape[-1]
+    if batch % block_rows or width_in % chunk:
+        raise ValueError(f"batch ({batch}) must be a multiple of block_rows ({block_rows}) and the input width "
+                         f"({width_in}) of chunk ({chunk})")
+    row_vector = pl.BlockSpec((1, 1, width), lambda m, i: (m, 0, 0))
+    return pl.pallas_call(
+        partial(_fused_kernel, chunk=chunk),
+        out_shape=jax.ShapeDtypeStruct((members, batch, width), x.dtype),
+        grid=(members, batch // block_rows),
+        in_specs=[pl.BlockSpec((1, block_rows, width_in), lambda m, i: (m, i, 0)),
+                  pl.BlockSpec((1, width_in, width), lambda m, i: (m, 0, 0)),
+                  row_vector, row_vector, row_vector],
+        out_specs=pl.BlockSpec((1, block_rows, width), lambda m, i: (m, i, 0)),
+        interpret=interpret,
+    )(x, kernel, bias[:, None], scale[:, None], offset[:, None])
+
+
+def layer_params(key, members: int, width: int):
+    """PyTorch-style uniform kernels, bias 0.1 (offrl.networks' hidden layers) and a LayerNorm moved off 1 and 0."""
+    k1, k2, k3 = jax.random.split(key, 3)
+    bound = 1.0 / np.sqrt(width)
+    kernel = jax.random.uniform(k1, (members, width, width), minval=-bound, maxval=bound)
+    return (kernel, jnp.full((members, width), 0.1), 1.0 + 0.1 * jax.random.normal(k2, (members, width)),
+            0.1 * jax.random.normal(k3, (members, width)))
+
+
+def chained(layer, layers: int):
+    """`layers` applications of `layer`, each on the previous output, as one jitted scan."""
+
+    @jax.jit
+    def run(x, params):
+        return jax.lax.scan(lambda h, _: (layer(h, *params), None), x, None, length=layers)[0]
+
+    return run
+
+
+def time_layer(layer, x, params, layers: int, repeats: int = 5) -> float:
+    """µs per layer: the best of `repeats` timed runs of the chain, after one that compiles."""
+    run = chained(layer, layers)
+    jax.block_until_ready(run(x, params))
+    best = np.inf
+    for _ in range(repeats):
+        tic = time.perf_counter()
+        jax.block_until_ready(run(x, params))
+        best = min(best, time.perf_counter() - tic)
+    return best / layers * 1e6
+
+
+def check(interpret: bool) -> float:
+    """Largest difference between the Pallas layer and the XLA layer on 2 members x 64 rows x 64 wide."""
+    key = jax.random.PRNGKey(0)
+    params = layer_params(key, 2, 64)
+    x = jax.random.normal(jax.random.PRNGKey(1), (2, 64, 64))
+    fused = fused_layer(x, *params, block_rows=16, chunk=32, interpret=interpret)
+    return float(jnp.abs(fused - xla_layer(x, *params)).max())
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--members", type=int, nargs="+", default=[2, 20, 200], help="critics x seeds")
+    parser.add_argument("--batch", type=int, default=1024)
+    parser.add_argument("--width", type=int, default=256)
+    parser.add_argument("--layers", type=int, default=200)
+    parser.add_argument("--block_rows", type=int, nargs="+", default=[32, 64])
+    parser.add_argument("--check", action="store_true", help="compare with the XLA layer and stop")
+    args = parser.parse_args()
+    device = jax.devices()[0]
+    interpret = device.platform != "gpu"
+    print(f"device: {device.platform} {device.device_kind}; jax {jax.__version__}; Pallas "
+          f"{'interpret mode' if interpret else 'Triton'}")
+    print(f"max |Pallas - XLA| on a 2 x 64 x 64 layer: {check(interpret):.2e}")
+    if args.check:
+        return
+    print(f"\nbatch {args.batch}, width {args.width}, {args.layers} chained layers per timed run, best of 5\n")
+    print("| members | XLA µs/layer | " + " | ".join(f"Pallas, {b}-row blocks, µs/layer" for b in args.block_rows)
+          + " | best Pallas / XLA |")
+    print("|---|--:|" + "--:|" * len(args.block_rows) + "--:|")
+    for members in args.members:
+        params = layer_params(jax.random.PRNGKey(0), members, args.width)
+        x = jax.random.normal(jax.random.PRNGKey(1), (members, args.batch, args.width))
+        xla = time_layer(xla_layer, x, params, args.layers)
+        fused = []
+        for b in args.block_rows:
+            try:
+                fused.append(time_layer(partial(fused_layer, block_rows=b, interpret=interpret), x, params,
+                                        args.layers))
+            except Exception as error:  # noqa: BLE001 -- Pallas and Triton lowering errors: say so, go on
+                print(f"<!-- {members} members, {b}-row blocks: {type(error).__name__}: "
+                      f"{str(error).splitlines()[0][:300]} -->")
+                fused.append(np.nan)
+        best = np.nanmin(fused) / xla if not np.isnan(fused).all() else np.nan
+        print(f"| {members} | {xla:.1f} | " + " | ".join(f"{t:.1f}" for t in fused) + f" | {best:.2f}x |", flush=True)
+
+
+if __name__ == "__main__":
+    main()
