@@ -24,6 +24,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from jax.experimental import pallas as pl
+from jax.experimental.pallas import triton as pallas_triton
 
 EPS = 1e-6  # flax.linen.LayerNorm's default, as offrl.networks.MLP uses it
 
@@ -51,9 +52,12 @@ def _fused_kernel(x_ref, w_ref, b_ref, s_ref, o_ref, y_ref, *, chunk: int):
     y_ref[0] = (h - mean) * jax.lax.rsqrt(var + EPS) * s_ref[0] + o_ref[0]
 
 
-@partial(jax.jit, static_argnames=("block_rows", "chunk", "interpret"))
-def fused_layer(x, kernel, bias, scale, offset, block_rows: int = 32, chunk: int = 32, interpret: bool = False):
-    """xla_layer as one Pallas kernel; grid: (member, block of `block_rows` rows)."""
+@partial(jax.jit, static_argnames=("block_rows", "chunk", "num_warps", "interpret"))
+def fused_layer(x, kernel, bias, scale, offset, block_rows: int = 32, chunk: int = 32, num_warps: int = 4,
+                interpret: bool = False):
+    """xla_layer as one Pallas kernel; grid: (member, block of `block_rows` rows). Triton's compiler parameters
+    choose Pallas's Triton backend on a GPU: there a kernel's refs stay in global memory and only the chunks it
+    loads take registers, whereas the Mosaic GPU backend would stage the whole weight block in shared memory."""
     members, batch, width_in = x.shape
     width = kernel.shape[-1]
     if batch % block_rows or width_in % chunk:
@@ -68,6 +72,7 @@ def fused_layer(x, kernel, bias, scale, offset, block_rows: int = 32, chunk: int
                   pl.BlockSpec((1, width_in, width), lambda m, i: (m, 0, 0)),
                   row_vector, row_vector, row_vector],
         out_specs=pl.BlockSpec((1, block_rows, width), lambda m, i: (m, i, 0)),
+        compiler_params=pallas_triton.CompilerParams(num_warps=num_warps, num_stages=2),
         interpret=interpret,
     )(x, kernel, bias[:, None], scale[:, None], offset[:, None])
 

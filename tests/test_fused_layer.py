@@ -38,3 +38,14 @@ def test_shapes_the_kernel_cannot_split_are_refused():
     params = bench.layer_params(jax.random.PRNGKey(0), 1, 32)
     with pytest.raises(ValueError, match="multiple of block_rows"):
         bench.fused_layer(jnp.zeros((1, 24, 32)), *params, block_rows=16, interpret=True)
+
+
+def test_the_kernel_lowers_for_a_gpu_with_triton():
+    """Lowered for CUDA from this CPU machine (Triton's own compile to GPU code runs only on the GPU): the shapes of
+    the bench (2 critics x 1024 rows x 256 wide) pass Pallas's Triton lowering, so a GPU lease does not find out."""
+    params = bench.layer_params(jax.random.PRNGKey(0), 2, 256)
+    triton = "__gpu$xla.gpu.triton"
+    lowered = jax.export.export(jax.jit(bench.fused_layer), platforms=["cuda"],
+                                disabled_checks=[jax.export.DisabledSafetyCheck.custom_call(triton)])(
+        jnp.zeros((2, 1024, 256)), *params)
+    assert triton in lowered.mlir_module()
