@@ -29,12 +29,18 @@ from jax.experimental.pallas import triton as pallas_triton
 EPS = 1e-6  # flax.linen.LayerNorm's default, as offrl.networks.MLP uses it
 
 
+def relu_layer_norm(z, scale, offset):
+    """ReLU, then LayerNorm over the last axis: the part of a hidden layer after its affine map, shared by the XLA
+    layer and the kernel so that both compute it the same way."""
+    h = jnp.maximum(z, 0.0)
+    mean = jnp.mean(h, axis=-1, keepdims=True)
+    var = jnp.mean((h - mean) ** 2, axis=-1, keepdims=True)
+    return (h - mean) * jax.lax.rsqrt(var + EPS) * scale + offset
+
+
 def xla_layer(x, kernel, bias, scale, offset):
     """[M, B, K] -> [M, B, N]: per member relu(x W + b), then LayerNorm, as offrl.networks.MLP's hidden layer."""
-    h = jax.nn.relu(jnp.einsum("mbk,mkn->mbn", x, kernel) + bias[:, None])
-    mean = h.mean(-1, keepdims=True)
-    var = ((h - mean) ** 2).mean(-1, keepdims=True)
-    return (h - mean) * jax.lax.rsqrt(var + EPS) * scale[:, None] + offset[:, None]
+    return relu_layer_norm(jnp.einsum("mbk,mkn->mbn", x, kernel) + bias[:, None], scale[:, None], offset[:, None])
 
 
 def _fused_kernel(x_ref, w_ref, b_ref, s_ref, o_ref, y_ref, *, chunk: int):
@@ -46,10 +52,7 @@ def _fused_kernel(x_ref, w_ref, b_ref, s_ref, o_ref, y_ref, *, chunk: int):
 
     acc = jnp.zeros(y_ref.shape[1:], jnp.float32)
     acc = jax.lax.fori_loop(0, width_in // chunk, gemm_chunk, acc)
-    h = jnp.maximum(acc + b_ref[0], 0.0)
-    mean = jnp.mean(h, axis=-1, keepdims=True)
-    var = jnp.mean((h - mean) ** 2, axis=-1, keepdims=True)
-    y_ref[0] = (h - mean) * jax.lax.rsqrt(var + EPS) * s_ref[0] + o_ref[0]
+    y_ref[0] = relu_layer_norm(acc + b_ref[0], s_ref[0], o_ref[0])
 
 
 @partial(jax.jit, static_argnames=("block_rows", "chunk", "num_warps", "interpret"))

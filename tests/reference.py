@@ -1,8 +1,10 @@
 """Helpers shared by the test files: numpy forward passes of offrl.networks from parameter dicts (the references that
-the loss tests compare against), a tree comparison, small made-up data sets, a jitted window gather, and the
-poisoned epochs and interruptions of the divergence and resume tests."""
+the loss tests compare against), a tree comparison, small made-up data sets, a jitted window gather, the
+poisoned epochs and interruptions of the divergence and resume tests, and bench/ scripts imported as modules."""
 
+import importlib.util
 from functools import partial
+from pathlib import Path
 
 import h5py
 import jax
@@ -17,6 +19,14 @@ from world_model.sequences import gather_windows
 TINY_WORLD_MODEL = {"history": 3, "lstm_layers": 2, "lstm_hidden": 16, "gru_hidden": 16, "horizon": 2,
                     "batch_size": 64, "max_epochs": 1, "steps_per_epoch": 20, "vae_hidden": 32, "vae_steps": 50,
                     "val_windows": 256}
+
+
+def bench_module(name: str):
+    """A script of bench/ (not a package) imported as a module, for tests of its arithmetic and kernels."""
+    spec = importlib.util.spec_from_file_location(name, Path(__file__).resolve().parents[1] / "bench" / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
 
 
 @partial(jax.jit, static_argnums=2)

@@ -1,14 +1,10 @@
 """bench/corl_processes.py's arithmetic on synthetic epoch logs (no CORL code, no subprocesses)."""
 
-import importlib.util
-import os
-
 import pytest
 
-_spec = importlib.util.spec_from_file_location(
-    "corl_processes", os.path.join(os.path.dirname(__file__), "..", "bench", "corl_processes.py"))
-bench = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(bench)
+from tests.reference import bench_module
+
+bench = bench_module("corl_processes")
 
 
 def _log(times, evals):

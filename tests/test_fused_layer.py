@@ -1,20 +1,15 @@
 """bench/fused_layer.py's Pallas layer (Dense, ReLU, LayerNorm in one kernel) computes what the XLA layer and
 offrl.networks.MLP's hidden layer compute; off a GPU it runs in Pallas's interpret mode."""
 
-import importlib.util
-import os
-
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
 from offrl.networks import MLP
+from tests.reference import bench_module
 
-_spec = importlib.util.spec_from_file_location(
-    "fused_layer", os.path.join(os.path.dirname(__file__), "..", "bench", "fused_layer.py"))
-bench = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(bench)
+bench = bench_module("fused_layer")
 
 
 def test_the_pallas_layer_matches_the_xla_layer():
@@ -41,8 +36,8 @@ def test_shapes_the_kernel_cannot_split_are_refused():
 
 
 def test_the_kernel_lowers_for_a_gpu_with_triton():
-    """Lowered for CUDA from this CPU machine (Triton's own compile to GPU code runs only on the GPU): the shapes of
-    the bench (2 critics x 1024 rows x 256 wide) pass Pallas's Triton lowering, so a GPU lease does not find out."""
+    """Lowered for CUDA on the CPU (Triton's own compile to GPU code runs only on a GPU): the bench's shapes (2
+    critics x 1024 rows x 256 wide) pass Pallas's Triton lowering, so a failure there shows here, not on a GPU."""
     params = bench.layer_params(jax.random.PRNGKey(0), 2, 256)
     triton = "__gpu$xla.gpu.triton"
     lowered = jax.export.export(jax.jit(bench.fused_layer), platforms=["cuda"],
