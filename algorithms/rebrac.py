@@ -51,6 +51,9 @@ class ReBRACParams:
     actor_bc_coef: float = 1e-3  # beta1
     critic_bc_coef: float = 1e-3  # beta2
     normalize_q: bool = True  # lambda = 1 / mean|Q| in the actor loss
+    # The critics' hidden-to-hidden layers as one Pallas kernel each (offrl/fused.py; interpret mode, slow, off a
+    # GPU): the same values as XLA's kernels, which stay the default until a GPU measures this faster.
+    fused_critic: bool = False
 
     def validate(self) -> None:
         check_td_learning(self, ("actor_lr", "critic_lr"))
@@ -61,6 +64,8 @@ class ReBRACParams:
         if self.actor_layer_norm:
             raise FieldError("actor_layer_norm", "must be false: the exported actors (actor_seed<k>.npz, "
                                                  "offrl.networks.export_actor) have no LayerNorm")
+        if self.fused_critic and not self.critic_layer_norm:
+            raise FieldError("fused_critic", "needs critic_layer_norm: the fused kernel includes the LayerNorm")
 
 
 # The ReBRAC fields a sweep may vary (offrl/sweep.py): every float of the section, none of them in a shape or in
@@ -105,7 +110,7 @@ class ActorCritic(NamedTuple):
     def create(cls, p: ReBRACParams, action_dim: int) -> "ActorCritic":
         hidden = (p.hidden_dim,) * p.num_layers
         return cls(DeterministicActor(action_dim, hidden, p.actor_layer_norm),
-                   CriticEnsemble(p.num_critics, hidden, p.critic_layer_norm),
+                   CriticEnsemble(p.num_critics, hidden, p.critic_layer_norm, fused=p.fused_critic),
                    optax.adam(p.actor_lr), optax.adam(p.critic_lr), p)
 
     def init(self, key: jax.Array, obs_dim: int, action_dim: int) -> ReBRACState:

@@ -1,13 +1,16 @@
 """ReBRAC training speed: updates per second on a 1M-transition dataset for 1, 10, 30 and 100 vmapped seeds.
 
-    python bench/rebrac_speed.py [--seeds 1 10 30 100] [--epochs 3] [--size 1000000] [--unroll 1 4] [--baseline]
+    python bench/rebrac_speed.py [--seeds 1 10 30 100] [--epochs 3] [--size 1000000] [--unroll 1 4] [--baseline] \
+        [--fused]
     python bench/rebrac_speed.py --cost [--seeds 1 10 100]     # XLA's FLOP and byte counts per seed-update
 
 Runs on JAX's default backend (the GPU when there is one; JAX_PLATFORMS=cpu forces the CPU). Each row times whole
 jitted epochs of 1000 updates after one warm-up epoch, excluding evaluation. `--baseline` also times, in the same
 process, an epoch with CORL's loop structure (a fori_loop with a per-update lax.cond between the full and the
 critic-only update) over the same networks and losses, so the gain from the scan structure is a ratio measured on
-the same card. Speed does not depend on the data's values, so the dataset is random with hopper's shapes.
+the same card. `--fused` also times the critics' hidden layers as Pallas kernels (`rebrac.fused_critic`,
+offrl/fused.py) against XLA's kernels, in the same process. Speed does not depend on the data's values, so the
+dataset is random with hopper's shapes.
 
 `--cost` prints, instead of timing, the compiled program's own count (`cost_analysis()` of the backend it runs
 on) of FLOPs and bytes accessed per seed-update. It compiles an epoch of one group of policy_freq updates, because
@@ -86,6 +89,7 @@ def main() -> None:
     parser.add_argument("--batch_size", type=int, default=1024)
     parser.add_argument("--unroll", type=int, nargs="+", default=[1])
     parser.add_argument("--baseline", action="store_true")
+    parser.add_argument("--fused", action="store_true", help="also time the fused critic layers (rebrac.fused_critic)")
     parser.add_argument("--cost", action="store_true", help="print XLA's FLOPs and bytes per seed-update, no timing")
     args = parser.parse_args()
     device = jax.devices()[0]
@@ -100,16 +104,21 @@ def main() -> None:
             cost = cost_per_seed_update(ac, seeds, data)
             print(f"| {seeds} | {cost['flops'] / 1e9:.3f} | {cost['bytes accessed'] / 1e6:.1f} |", flush=True)
         return
-    variants = [(f"scan, unroll {u}", make_epoch(ac, args.updates, u)) for u in args.unroll]
+    variants = [(f"scan, unroll {u}", ac, make_epoch(ac, args.updates, u)) for u in args.unroll]
+    if args.fused:
+        fused = ActorCritic.create(ReBRACParams(batch_size=args.batch_size, fused_critic=True), ACTION_DIM)
+        variants += [(f"scan, unroll {u}, fused critic", fused, make_epoch(fused, args.updates, u))
+                     for u in args.unroll]
     if args.baseline:
-        variants.append(("CORL-style fori_loop + lax.cond", corl_style_epoch(ac, args.updates)))
+        variants.append(("CORL-style fori_loop + lax.cond", ac, corl_style_epoch(ac, args.updates)))
     print("| loop | seeds | updates/s (each seed) | seed-updates/s | wall-clock vs 1 seed |")
     print("|---|---|---|---|---|")
-    for name, epoch in variants:
+    for name, net, epoch in variants:
         one = None
         for seeds in args.seeds:
             keys = jax.vmap(jax.random.PRNGKey)(jnp.arange(seeds))
-            seconds = time_epochs(lambda k: ac.init(k, OBS_DIM, ACTION_DIM), epoch, keys, data, args.epochs)
+            seconds = time_epochs(lambda k, net=net: net.init(k, OBS_DIM, ACTION_DIM), epoch, keys, data,
+                                  args.epochs)
             one = one or (seconds if seeds == args.seeds[0] else None)
             rate = args.updates / seconds
             print(f"| {name} | {seeds} | {rate:,.0f} | {rate * seeds:,.0f} | {seconds / one:.2f}x |", flush=True)
