@@ -14,6 +14,8 @@ of parameters: the time of a layer does not depend on their values. The Pallas k
 one member per program: the GEMM over the input width in chunks of 32 (a whole 256 x 256 float32 weight block
 would not fit a GPU's shared memory), then bias, ReLU and LayerNorm on the rows it holds. On a GPU it is compiled
 with Triton; elsewhere it runs in Pallas's interpret mode, which only checks that it computes the same thing.
+The kernel is offrl.fused's, which `rebrac.fused_critic` trains with; `bench/rebrac_speed.py --fused` times whole
+updates with it.
 """
 
 import argparse
@@ -23,61 +25,15 @@ from functools import partial
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax.experimental import pallas as pl
-from jax.experimental.pallas import triton as pallas_triton
 
-EPS = 1e-6  # flax.linen.LayerNorm's default, as offrl.networks.MLP uses it
+from offrl.fused import pallas_layer, xla_layer
 
 
-def relu_layer_norm(z, scale, offset):
-    """ReLU, then LayerNorm over the last axis: the part of a hidden layer after its affine map, shared by the XLA
-    layer and the kernel so that both compute it the same way."""
-    h = jnp.maximum(z, 0.0)
-    mean = jnp.mean(h, axis=-1, keepdims=True)
-    var = jnp.mean((h - mean) ** 2, axis=-1, keepdims=True)
-    return (h - mean) * jax.lax.rsqrt(var + EPS) * scale + offset
-
-
-def xla_layer(x, kernel, bias, scale, offset):
-    """[M, B, K] -> [M, B, N]: per member relu(x W + b), then LayerNorm, as offrl.networks.MLP's hidden layer."""
-    return relu_layer_norm(jnp.einsum("mbk,mkn->mbn", x, kernel) + bias[:, None], scale[:, None], offset[:, None])
-
-
-def _fused_kernel(x_ref, w_ref, b_ref, s_ref, o_ref, y_ref, *, chunk: int):
-    width_in = x_ref.shape[-1]
-
-    def gemm_chunk(i, acc):
-        cols = pl.ds(i * chunk, chunk)
-        return acc + jnp.dot(x_ref[0, :, cols], w_ref[0, cols, :], preferred_element_type=jnp.float32)
-
-    acc = jnp.zeros(y_ref.shape[1:], jnp.float32)
-    acc = jax.lax.fori_loop(0, width_in // chunk, gemm_chunk, acc)
-    y_ref[0] = relu_layer_norm(acc + b_ref[0], s_ref[0], o_ref[0])
-
-
-@partial(jax.jit, static_argnames=("block_rows", "chunk", "num_warps", "interpret"))
 def fused_layer(x, kernel, bias, scale, offset, block_rows: int = 32, chunk: int = 32, num_warps: int = 4,
                 interpret: bool = False):
-    """xla_layer as one Pallas kernel; grid: (member, block of `block_rows` rows). Triton's compiler parameters
-    choose Pallas's Triton backend on a GPU: there a kernel's refs stay in global memory and only the chunks it
-    loads take registers, whereas the Mosaic GPU backend would stage the whole weight block in shared memory."""
-    members, batch, width_in = x.shape
-    width = kernel.shape[-1]
-    if batch % block_rows or width_in % chunk:
-        raise ValueError(f"batch ({batch}) must be a multiple of block_rows ({block_rows}) and the input width "
-                         f"({width_in}) of chunk ({chunk})")
-    row_vector = pl.BlockSpec((1, 1, width), lambda m, i: (m, 0, 0))
-    return pl.pallas_call(
-        partial(_fused_kernel, chunk=chunk),
-        out_shape=jax.ShapeDtypeStruct((members, batch, width), x.dtype),
-        grid=(members, batch // block_rows),
-        in_specs=[pl.BlockSpec((1, block_rows, width_in), lambda m, i: (m, i, 0)),
-                  pl.BlockSpec((1, width_in, width), lambda m, i: (m, 0, 0)),
-                  row_vector, row_vector, row_vector],
-        out_specs=pl.BlockSpec((1, block_rows, width), lambda m, i: (m, i, 0)),
-        compiler_params=pallas_triton.CompilerParams(num_warps=num_warps, num_stages=2),
-        interpret=interpret,
-    )(x, kernel, bias[:, None], scale[:, None], offset[:, None])
+    """The forward pass of one fused layer (offrl.fused.pallas_layer), without the pre-activation training keeps."""
+    return pallas_layer(x, kernel, bias, scale, offset, block_rows=block_rows, chunk=chunk, num_warps=num_warps,
+                        interpret=interpret)
 
 
 def layer_params(key, members: int, width: int):
