@@ -61,7 +61,7 @@ pyrallis.wrappers.field_wrapper.FieldWrapper.help = property(_escaped_field_help
 WANDB_MODES = ("online", "offline", "disabled")
 # What `--resume DIR` may change: how long the run goes on and how it is run or logged, not what it trains.
 RESUME_OVERRIDES = ("num_epochs", "time_limit_minutes", "eval_every", "num_devices", "scan_unroll", "wandb_mode",
-                    "wandb_project", "world_model.cache_dir", "world_model.lstm_schedule")
+                    "wandb_project", "world_model.cache_dir", "world_model.lstm_schedule", "rebrac.fused_critic")
 
 
 @dataclass

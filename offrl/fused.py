@@ -78,7 +78,7 @@ def pallas_layer(x, kernel, bias, scale, offset, with_preactivation: bool = Fals
     row_vector = pl.BlockSpec((1, 1, width), lambda m, i: (m, 0, 0))
     rows = pl.BlockSpec((1, block_rows, width), lambda m, i: (m, i, 0))
     out = jax.ShapeDtypeStruct((members, batch, width), x.dtype)
-    result = pl.pallas_call(
+    return pl.pallas_call(
         partial(_kernel, chunk=chunk),
         out_shape=(out, out) if with_preactivation else out,
         grid=(members, batch // block_rows),
@@ -89,7 +89,6 @@ def pallas_layer(x, kernel, bias, scale, offset, with_preactivation: bool = Fals
         compiler_params=pallas_triton.CompilerParams(num_warps=num_warps, num_stages=2),
         interpret=interpret,
     )(x, kernel, bias[:, None], scale[:, None], offset[:, None])
-    return result
 
 
 @jax.custom_vjp
