@@ -114,6 +114,7 @@ THRESHOLD_FIELDS = ("E_t", "E_max", "S_t", "D_t", "l_p")
 @dataclass
 class MoReBRACConfig(TrainConfig):
     algorithm: ClassVar[str] = "morebrac"  # what its run folders hold (run.json)
+    resume_overrides: ClassVar[tuple[str, ...]] = ("rebrac.fused_critic",)  # kernels, not what is trained
     # What a sweep may vary (offrl/sweep.py): ReBRAC's floats, the vetting's numbers, and the thresholds, which
     # each setting calibrates on the real data and its members read as arrays (`member_sweep`).
     sweepable: ClassVar[tuple[str, ...]] = REBRAC_SWEEPABLE + tuple(f"morebrac.{name}" for name in (

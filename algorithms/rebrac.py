@@ -78,6 +78,7 @@ REBRAC_SWEEPABLE = tuple(f"rebrac.{name}" for name in ("actor_lr", "critic_lr", 
 class ReBRACConfig(TrainConfig):
     algorithm: ClassVar[str] = "rebrac"  # what its run folders hold (run.json)
     sweepable: ClassVar[tuple[str, ...]] = REBRAC_SWEEPABLE
+    resume_overrides: ClassVar[tuple[str, ...]] = ("rebrac.fused_critic",)  # kernels, not what is trained
     normalize_states: bool = False  # raw states, as CORL's ReBRAC (normalize_states: false in every Gym config)
     rebrac: ReBRACParams = field(default_factory=ReBRACParams)
 

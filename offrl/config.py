@@ -61,7 +61,7 @@ pyrallis.wrappers.field_wrapper.FieldWrapper.help = property(_escaped_field_help
 WANDB_MODES = ("online", "offline", "disabled")
 # What `--resume DIR` may change: how long the run goes on and how it is run or logged, not what it trains.
 RESUME_OVERRIDES = ("num_epochs", "time_limit_minutes", "eval_every", "num_devices", "scan_unroll", "wandb_mode",
-                    "wandb_project", "world_model.cache_dir", "world_model.lstm_schedule", "rebrac.fused_critic")
+                    "wandb_project", "world_model.cache_dir", "world_model.lstm_schedule")
 
 
 @dataclass
@@ -95,6 +95,8 @@ class TrainConfig:
     sweep: list[str] = field(default_factory=list)
 
     algorithm: ClassVar[str] = ""  # the algorithm a subclass trains, as its run folders name it
+    # A subclass's dotted fields that, like RESUME_OVERRIDES, change how it runs and not what it trains.
+    resume_overrides: ClassVar[tuple[str, ...]] = ()
     # The dotted fields `--sweep` may vary (offrl/sweep.py): floats that the algorithm reads as arrays, never in
     # shapes or Python control flow; () for an algorithm without sweeps.
     sweepable: ClassVar[tuple[str, ...]] = ()
@@ -502,13 +504,15 @@ def flat_fields(config, prefix: str = "") -> dict:
 
 
 def check_resume_overrides(saved, asked, resume: str) -> None:
-    """`--resume` continues the run its folder holds: only RESUME_OVERRIDES may differ from its config.yaml."""
+    """`--resume` continues the run its folder holds: only RESUME_OVERRIDES and the config class's own
+    `resume_overrides` may differ from its config.yaml."""
     before, after = flat_fields(saved), flat_fields(asked)
-    changed = [k for k in after if k not in RESUME_OVERRIDES and after[k] != before.get(k)]
+    may_change = RESUME_OVERRIDES + type(asked).resume_overrides
+    changed = [k for k in after if k not in may_change and after[k] != before.get(k)]
     if changed:
         shown = ", ".join(f"{k} (the run has {before.get(k)!r}, asked {after[k]!r})" for k in changed)
         raise ConfigError(f"--resume {resume} continues that run as it was configured; it cannot change {shown}. "
-                          f"On resume only {', '.join(RESUME_OVERRIDES)} may change; start a new run (a new "
+                          f"On resume only {', '.join(may_change)} may change; start a new run (a new "
                           f"--run_name) for other settings")
 
 

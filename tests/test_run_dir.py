@@ -1,5 +1,6 @@
 """Run folders you can trust: never reused, resumed as what they are, checkpoints checked, names that are names."""
 
+import dataclasses
 import json
 import shutil
 
@@ -11,7 +12,7 @@ import yaml
 import offrl.training
 from algorithms import rebrac, td3_bc
 from experiments.results import dataset_row, find_runs, group_cells
-from offrl.config import ConfigError, TrainConfig
+from offrl.config import ConfigError, TrainConfig, check_resume_overrides
 from offrl.run_dir import RunDir, RunDirError, check_resumable, read_checkpoint
 from tests.reference import nan_after_actor_steps
 
@@ -59,6 +60,15 @@ def test_resume_refuses_another_config_file_and_changed_settings(finished, tmp_p
     with pytest.raises(ConfigError, match=r"cannot change rebrac.hidden_dim \(the run has 16, asked 32\)"):
         rebrac.main(["--resume", str(folder), "--rebrac.hidden_dim", "32"])
     assert yaml.safe_load((folder / "config.yaml").read_text())["rebrac"]["hidden_dim"] == 16
+
+
+def test_resume_may_switch_the_fused_critic_kernels_only():
+    """rebrac.fused_critic changes kernels, not the networks, so a resumed run may switch it (ReBRACConfig's
+    resume_overrides); a changed network size is still refused, and the message names what may change."""
+    saved = rebrac.ReBRACConfig()
+    check_resume_overrides(saved, dataclasses.replace(saved, rebrac=rebrac.ReBRACParams(fused_critic=True)), "run")
+    with pytest.raises(ConfigError, match=r"cannot change rebrac.hidden_dim .*rebrac.fused_critic may change"):
+        check_resume_overrides(saved, dataclasses.replace(saved, rebrac=rebrac.ReBRACParams(hidden_dim=32)), "run")
 
 
 def corrupt(path, how):
