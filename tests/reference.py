@@ -59,6 +59,19 @@ def np_critics(params, obs, act, layer_norm):
                      for i in range(mlp["Dense_0"]["kernel"].shape[0])])
 
 
+def np_actor(params, obs):
+    """numpy forward pass of offrl.networks.DeterministicActor (no LayerNorm): tanh of its MLP."""
+    return np.tanh(np_mlp(params["params"]["MLP_0"], obs, False))
+
+
+def with_moved_targets(state):
+    """A TD3-family state whose actor and critic targets differ from the online networks (every parameter + 0.05),
+    so that a loss reading the wrong copy shows."""
+    perturb = lambda t: jax.tree.map(lambda x: x + 0.05, t)
+    return state._replace(actor=state.actor._replace(target_params=perturb(state.actor.params)),
+                          critic=state.critic._replace(target_params=perturb(state.critic.params)))
+
+
 def tree_equal(a, b):
     return all(jax.tree.leaves(jax.tree.map(lambda x, y: bool(jnp.array_equal(x, y)), a, b)))
 

@@ -7,14 +7,10 @@ import pytest
 
 from algorithms.rebrac import ActorCritic, ReBRACConfig, ReBRACParams, make_algorithm, make_epoch
 from offrl.seeds import seed_keys
-from tests.reference import np_critics, np_mlp, random_transitions, tree_equal
+from tests.reference import np_actor, np_critics, random_transitions, tree_equal, with_moved_targets
 
 OBS, ACT = 3, 2
 P = ReBRACParams(hidden_dim=8, num_layers=2, batch_size=16, actor_bc_coef=0.3, critic_bc_coef=0.7, gamma=0.9)
-
-
-def np_actor(params, obs):
-    return np.tanh(np_mlp(params["params"]["MLP_0"], obs, False))
 
 
 def fixed_batch(n=16, seed=0):
@@ -24,12 +20,7 @@ def fixed_batch(n=16, seed=0):
 @pytest.fixture
 def setup():
     ac = ActorCritic.create(P, ACT)
-    state = ac.init(jax.random.PRNGKey(0), OBS, ACT)
-    # Make targets differ from the online networks so that a mix-up would show.
-    perturb = lambda t: jax.tree.map(lambda x: x + 0.05, t)
-    state = state._replace(actor=state.actor._replace(target_params=perturb(state.actor.params)),
-                           critic=state.critic._replace(target_params=perturb(state.critic.params)))
-    return ac, state, fixed_batch()
+    return ac, with_moved_targets(ac.init(jax.random.PRNGKey(0), OBS, ACT)), fixed_batch()
 
 
 def test_init_follows_corl(setup):

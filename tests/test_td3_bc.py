@@ -12,14 +12,10 @@ from algorithms.td3_bc import TD3BC, TD3BCParams
 from offrl.config import load_config
 from offrl.networks import actor_layers
 from offrl.run_dir import read_checkpoint
-from tests.reference import np_critics, np_mlp, random_transitions, tree_equal
+from tests.reference import np_actor, np_critics, random_transitions, tree_equal, with_moved_targets
 
 OBS, ACT, HIDDEN = 3, 2, 8
 P = TD3BCParams(hidden_dim=HIDDEN, batch_size=16, alpha=1.7, gamma=0.9)
-
-
-def np_actor(params, obs):
-    return np.tanh(np_mlp(params["params"]["MLP_0"], obs, False))
 
 
 def fixed_batch(n=16, seed=0):
@@ -29,12 +25,7 @@ def fixed_batch(n=16, seed=0):
 @pytest.fixture
 def setup():
     ac = TD3BC.create(P, ACT)
-    state = ac.init(jax.random.PRNGKey(0), OBS, ACT)
-    # Make targets differ from the online networks so that a mix-up would show.
-    perturb = lambda t: jax.tree.map(lambda x: x + 0.05, t)
-    state = state._replace(actor=state.actor._replace(target_params=perturb(state.actor.params)),
-                           critic=state.critic._replace(target_params=perturb(state.critic.params)))
-    return ac, state, fixed_batch()
+    return ac, with_moved_targets(ac.init(jax.random.PRNGKey(0), OBS, ACT)), fixed_batch()
 
 
 def test_defaults_are_corls():
