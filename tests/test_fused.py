@@ -77,13 +77,13 @@ def test_a_fused_rebrac_epoch_is_the_default_one_for_vmapped_seeds():
     data = random_transitions(256, 11, 3)
     states = []
     for flag in (True, False):
-        ac = ActorCritic.create(ReBRACParams(hidden_dim=32, batch_size=32, fused_critic=flag), 3)
+        ac = ActorCritic.create(ReBRACParams(hidden_dim=32, num_layers=2, batch_size=32, fused_critic=flag), 3)
         state = jax.jit(vmap_seeds(lambda k, ac=ac: ac.init(k, 11, 3)))(keys)
         states.append(jax.jit(jax.vmap(make_epoch(ac, 2), in_axes=(0, None)))(state, data)[0])
     assert_trees_close(states[0].critic.params, states[1].critic.params)
     assert_trees_close(states[0].actor.params, states[1].actor.params)
     assert not np.allclose(states[1].critic.params["params"]["VmapCritic_0"]["MLP_0"]["Dense_1"]["kernel"],
-                           ActorCritic.create(ReBRACParams(hidden_dim=32), 3).init(keys[0], 11, 3)
+                           ActorCritic.create(ReBRACParams(hidden_dim=32, num_layers=2), 3).init(keys[0], 11, 3)
                            .critic.params["params"]["VmapCritic_0"]["MLP_0"]["Dense_1"]["kernel"])
 
 
