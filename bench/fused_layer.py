@@ -6,7 +6,9 @@
 The question it answers is the one the ReBRAC profile leaves open (docs/benchmarks.md): an update is about 100
 small kernels, and fusing each layer's GEMM, bias, ReLU and LayerNorm into one kernel would cut that to about 30,
 but whether that makes an update faster depends on how long the fused kernel takes against the kernels it
-replaces. This times the forward pass of one layer only; the backward pass and the optimiser are not fused here.
+replaces. The first table times the forward pass of one layer; the second the forward and backward passes as
+training runs them (offrl.fused's custom gradient: the kernel also writes the pre-activation, the backward pass is
+XLA's). The optimiser is not part of either.
 
 Each row runs `--layers` layers one after the other in a `lax.scan` (each layer's output is the next one's input,
 so nothing overlaps) for `--members` critics (2 critics x seeds) and reports µs per layer. The layers share one set
@@ -26,7 +28,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from offrl.fused import pallas_layer, xla_layer
+from offrl.fused import fused_hidden_layer, pallas_layer, xla_layer
 
 
 def fused_layer(x, kernel, bias, scale, offset, block_rows: int = 32, chunk: int = 32, num_warps: int = 4,
@@ -45,19 +47,21 @@ def layer_params(key, members: int, width: int):
             0.1 * jax.random.normal(k3, (members, width)))
 
 
-def chained(layer, layers: int):
-    """`layers` applications of `layer`, each on the previous output, as one jitted scan."""
+def chained(layer, layers: int, gradient: bool = False):
+    """`layers` applications of `layer`, each on the previous output, as one jitted scan; with `gradient`, the
+    gradient of the output's sum with respect to the input and the parameters (forward and backward passes)."""
 
-    @jax.jit
     def run(x, params):
         return jax.lax.scan(lambda h, _: (layer(h, *params), None), x, None, length=layers)[0]
 
-    return run
+    if gradient:
+        return jax.jit(jax.grad(lambda x, params: run(x, params).sum(), argnums=(0, 1)))
+    return jax.jit(run)
 
 
-def time_layer(layer, x, params, layers: int, repeats: int = 5) -> float:
+def time_layer(layer, x, params, layers: int, repeats: int = 5, gradient: bool = False) -> float:
     """µs per layer: the best of `repeats` timed runs of the chain, after one that compiles."""
-    run = chained(layer, layers)
+    run = chained(layer, layers, gradient)
     jax.block_until_ready(run(x, params))
     best = np.inf
     for _ in range(repeats):
@@ -111,6 +115,16 @@ def main() -> None:
                 fused.append(np.nan)
         best = np.nanmin(fused) / xla if not np.isnan(fused).all() else np.nan
         print(f"| {members} | {xla:.1f} | " + " | ".join(f"{t:.1f}" for t in fused) + f" | {best:.2f}x |", flush=True)
+    print("\nForward and backward (the gradient of the chain's output sum), as training runs a layer: the fused "
+          "layer is\noffrl.fused.fused_hidden_layer (32-row blocks, the pre-activation saved, the backward pass in "
+          "XLA)\n")
+    print("| members | XLA µs/layer | fused µs/layer | fused / XLA |\n|---|--:|--:|--:|")
+    for members in args.members:
+        params = layer_params(jax.random.PRNGKey(0), members, args.width)
+        x = jax.random.normal(jax.random.PRNGKey(1), (members, args.batch, args.width))
+        xla = time_layer(xla_layer, x, params, args.layers, gradient=True)
+        both = time_layer(fused_hidden_layer, x, params, args.layers, gradient=True)
+        print(f"| {members} | {xla:.1f} | {both:.1f} | {both / xla:.2f}x |", flush=True)
 
 
 if __name__ == "__main__":
