@@ -1,4 +1,5 @@
-"""bench/corl_processes.py's arithmetic on synthetic epoch logs (no CORL code, no subprocesses)."""
+"""bench/corl_processes.py: its arithmetic on synthetic epoch logs and its argument checks (no CORL code, no
+subprocesses)."""
 
 import pytest
 
@@ -32,3 +33,12 @@ def test_common_window_counts_only_what_overlaps():
     assert seconds == 15.0  # 5 .. 20
     assert done == pytest.approx(50 + 100 + 50 + 25)
     assert bench.common_window([[(0.0, 1.0, 5)], [(2.0, 3.0, 5)]]) == (0.0, 0.0)
+
+
+def test_an_odd_update_count_with_ours_is_refused_before_any_process_starts(monkeypatch, capsys):
+    monkeypatch.setattr(bench.sys, "argv", ["corl_processes.py", "--corl_script", "absent.py", "--updates", "5",
+                                            "--ours"])
+    with pytest.raises(SystemExit) as stop:
+        bench.main()
+    assert stop.value.code == 2
+    assert "--updates 5 must be a multiple of ReBRAC's policy_freq (2)" in capsys.readouterr().err
