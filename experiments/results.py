@@ -35,9 +35,11 @@ from offrl.config import dataset_name
 from offrl.envs import DATASET_TYPES, ENV_SPECS, parse_dataset_name
 from offrl.plotting import eval_curve
 
-# Config fields that may differ between runs pooled into one cell: seeds and where / how the run was recorded.
+# Config fields that may differ between runs pooled into one cell: seeds, where / how the run was recorded, and
+# which kernels computed it (the LSTM's cell order, the fused critic layers: the same values up to rounding).
 POOL_IGNORES = {"seed", "num_seeds", "output_dir", "run_name", "wandb_mode", "wandb_project", "resume",
-                "scan_unroll", "num_devices", "time_limit_minutes", "world_model.cache_dir"}
+                "scan_unroll", "num_devices", "time_limit_minutes", "world_model.cache_dir",
+                "world_model.lstm_schedule", "rebrac.fused_critic"}
 _D4RL_FILE = re.compile(r"^(?P<env>[a-z0-9]+)_(?P<type>[a-z_]+)-(?P<version>v\d+)$")  # hopper_medium_replay-v2
 
 

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from algorithms.morebrac import MoReBRACConfig, MoReBRACParams
-from algorithms.rebrac import ReBRACConfig
+from algorithms.rebrac import ReBRACConfig, ReBRACParams
 from experiments import registry
 from experiments.results import TableError, find_runs, group_cells
 from experiments.runner import PlannedRun, plan_runs
@@ -122,7 +122,8 @@ def test_builder_prints_the_run_folders_of_each_cell(paper_runs, tmp_path, capsy
 
 def test_pooled_seeds_give_the_std_over_all_of_them(tmp_path):
     write_run(tmp_path, "a", "rebrac", [10, 20], seed=0)
-    write_run(tmp_path, "b", "rebrac", [30, 40], seed=2, scan_unroll=4)  # a speed knob: may differ
+    write_run(tmp_path, "b", "rebrac", [30, 40], seed=2, scan_unroll=4,  # speed knobs: may differ
+              rebrac=ReBRACParams(fused_critic=True))
     (cell,) = group_cells(find_runs([tmp_path])).values()
     assert sorted(cell.seeds) == [0, 1, 2, 3]
     assert cell.mean == 25.0 and cell.std == pytest.approx(np.std([10, 20, 30, 40]))
