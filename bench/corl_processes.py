@@ -302,9 +302,10 @@ def main() -> None:
     if args.ours:  # found out now, not after the CORL processes ran
         from algorithms.rebrac import ReBRACParams
 
-        if args.updates % ReBRACParams().policy_freq:
-            parser.error(f"--updates {args.updates} must be a multiple of ReBRAC's policy_freq "
-                         f"({ReBRACParams().policy_freq}) for --ours, whose epochs hold whole groups of updates")
+        policy_freq = ReBRACParams().policy_freq
+        if args.updates % policy_freq:
+            parser.error(f"--updates {args.updates} must be a multiple of ReBRAC's policy_freq ({policy_freq}) "
+                         f"for --ours, whose epochs hold whole groups of updates")
     if not os.path.isfile(args.corl_script):
         parser.error(f"--corl_script {args.corl_script}: no such file (see this script's docstring)")
     args.corl_script = os.path.abspath(args.corl_script)

@@ -28,14 +28,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from offrl.fused import fused_hidden_layer, pallas_layer, xla_layer
-
-
-def fused_layer(x, kernel, bias, scale, offset, block_rows: int = 32, chunk: int = 32, num_warps: int = 4,
-                interpret: bool = False):
-    """The forward pass of one fused layer (offrl.fused.pallas_layer), without the pre-activation training keeps."""
-    return pallas_layer(x, kernel, bias, scale, offset, block_rows=block_rows, chunk=chunk, num_warps=num_warps,
-                        interpret=interpret)
+from offrl.fused import fused_hidden_layer, interpret_here, pallas_layer, xla_layer
 
 
 def layer_params(key, members: int, width: int):
@@ -45,6 +38,12 @@ def layer_params(key, members: int, width: int):
     kernel = jax.random.uniform(k1, (members, width, width), minval=-bound, maxval=bound)
     return (kernel, jnp.full((members, width), 0.1), 1.0 + 0.1 * jax.random.normal(k2, (members, width)),
             0.1 * jax.random.normal(k3, (members, width)))
+
+
+def layer_inputs(members: int, batch: int, width: int):
+    """A layer's input [members, batch, width] and its parameters (layer_params), the same for every table."""
+    x = jax.random.normal(jax.random.PRNGKey(1), (members, batch, width))
+    return x, layer_params(jax.random.PRNGKey(0), members, width)
 
 
 def chained(layer, layers: int, gradient: bool = False):
@@ -73,10 +72,8 @@ def time_layer(layer, x, params, layers: int, repeats: int = 5, gradient: bool =
 
 def check(interpret: bool) -> float:
     """Largest difference between the Pallas layer and the XLA layer on 2 members x 64 rows x 64 wide."""
-    key = jax.random.PRNGKey(0)
-    params = layer_params(key, 2, 64)
-    x = jax.random.normal(jax.random.PRNGKey(1), (2, 64, 64))
-    fused = fused_layer(x, *params, block_rows=16, chunk=32, interpret=interpret)
+    x, params = layer_inputs(2, 64, 64)
+    fused = pallas_layer(x, *params, block_rows=16, chunk=32, interpret=interpret)
     return float(jnp.abs(fused - xla_layer(x, *params)).max())
 
 
@@ -90,7 +87,7 @@ def main() -> None:
     parser.add_argument("--check", action="store_true", help="compare with the XLA layer and stop")
     args = parser.parse_args()
     device = jax.devices()[0]
-    interpret = device.platform != "gpu"
+    interpret = interpret_here()
     print(f"device: {device.platform} {device.device_kind}; jax {jax.__version__}; Pallas "
           f"{'interpret mode' if interpret else 'Triton'}")
     print(f"max |Pallas - XLA| on a 2 x 64 x 64 layer: {check(interpret):.2e}")
@@ -101,13 +98,12 @@ def main() -> None:
           + " | best Pallas / XLA |")
     print("|---|--:|" + "--:|" * len(args.block_rows) + "--:|")
     for members in args.members:
-        params = layer_params(jax.random.PRNGKey(0), members, args.width)
-        x = jax.random.normal(jax.random.PRNGKey(1), (members, args.batch, args.width))
+        x, params = layer_inputs(members, args.batch, args.width)
         xla = time_layer(xla_layer, x, params, args.layers)
         fused = []
         for b in args.block_rows:
             try:
-                fused.append(time_layer(partial(fused_layer, block_rows=b, interpret=interpret), x, params,
+                fused.append(time_layer(partial(pallas_layer, block_rows=b, interpret=interpret), x, params,
                                         args.layers))
             except Exception as error:  # noqa: BLE001 -- Pallas and Triton lowering errors: say so, go on
                 print(f"<!-- {members} members, {b}-row blocks: {type(error).__name__}: "
@@ -120,8 +116,7 @@ def main() -> None:
           "XLA)\n")
     print("| members | XLA µs/layer | fused µs/layer | fused / XLA |\n|---|--:|--:|--:|")
     for members in args.members:
-        params = layer_params(jax.random.PRNGKey(0), members, args.width)
-        x = jax.random.normal(jax.random.PRNGKey(1), (members, args.batch, args.width))
+        x, params = layer_inputs(members, args.batch, args.width)
         xla = time_layer(xla_layer, x, params, args.layers, gradient=True)
         both = time_layer(fused_hidden_layer, x, params, args.layers, gradient=True)
         print(f"| {members} | {xla:.1f} | {both:.1f} | {both / xla:.2f}x |", flush=True)

@@ -64,17 +64,16 @@ def _kernel(x_ref, w_ref, b_ref, s_ref, o_ref, y_ref, *z_out, chunk: int):
 
 
 @partial(jax.jit, static_argnames=("with_preactivation", "block_rows", "chunk", "num_warps", "interpret"))
-def pallas_layer(x, kernel, bias, scale, offset, with_preactivation: bool = False, block_rows: int = BLOCK_ROWS,
-                 chunk: int = CHUNK, num_warps: int = 4, interpret: bool | None = None):
+def pallas_layer(x, kernel, bias, scale, offset, *, interpret: bool, with_preactivation: bool = False,
+                 block_rows: int = BLOCK_ROWS, chunk: int = CHUNK, num_warps: int = 4):
     """xla_layer as one Pallas kernel, grid (member, block of `block_rows` rows); with `with_preactivation` it
-    returns (y, z). `interpret` None: interpret mode everywhere but on a GPU."""
+    returns (y, z). `interpret` is passed, not looked up here, because it is a static argument of this jit: callers
+    decide it with interpret_here() each time they trace."""
     members, batch, width_in = x.shape
     width = kernel.shape[-1]
     if not fusable(batch, width_in, block_rows, chunk):
         raise ValueError(f"batch ({batch}) must be a multiple of block_rows ({block_rows}) and the input width "
                          f"({width_in}) of chunk ({chunk})")
-    if interpret is None:
-        interpret = interpret_here()
     row_vector = pl.BlockSpec((1, 1, width), lambda m, i: (m, 0, 0))
     rows = pl.BlockSpec((1, block_rows, width), lambda m, i: (m, i, 0))
     out = jax.ShapeDtypeStruct((members, batch, width), x.dtype)

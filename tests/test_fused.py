@@ -2,6 +2,8 @@
 values and gradients, alone, in the critic ensemble and in a ReBRAC update; off a GPU it runs in Pallas's interpret
 mode, and lowering for CUDA on the CPU checks that Triton accepts it."""
 
+from functools import partial
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -92,7 +94,7 @@ def test_fused_critics_need_layer_norm_and_blockable_shapes():
         ReBRACParams(critic_layer_norm=False, fused_critic=True).validate()
     params = bench.layer_params(jax.random.PRNGKey(0), 1, 32)
     with pytest.raises(ValueError, match="multiple of block_rows"):
-        bench.fused_layer(jnp.zeros((1, 24, 32)), *params, block_rows=16, interpret=True)
+        fused.pallas_layer(jnp.zeros((1, 24, 32)), *params, block_rows=16, interpret=True)
     assert not fused.fusable(24, 256) and not fused.fusable(1024, 14) and fused.fusable(1024, 256)
 
 
@@ -100,7 +102,7 @@ def test_the_kernel_lowers_for_a_gpu_with_triton():
     """Lowered for CUDA on the CPU (Triton's own compile to GPU code runs only on a GPU): the bench's shapes (2
     critics x 1024 rows x 256 wide) pass Pallas's Triton lowering, so a failure there shows here, not on a GPU."""
     params = bench.layer_params(jax.random.PRNGKey(0), 2, 256)
-    lowered = jax.export.export(jax.jit(bench.fused_layer), platforms=["cuda"],
+    lowered = jax.export.export(jax.jit(partial(fused.pallas_layer, interpret=False)), platforms=["cuda"],
                                 disabled_checks=[jax.export.DisabledSafetyCheck.custom_call(TRITON)])(
         jnp.zeros((2, 1024, 256)), *params)
     assert TRITON in lowered.mlir_module()
