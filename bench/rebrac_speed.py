@@ -1,7 +1,7 @@
 """ReBRAC training speed: updates per second on a 1M-transition dataset for 1, 10, 30 and 100 vmapped seeds.
 
     python bench/rebrac_speed.py [--seeds 1 10 30 100] [--epochs 3] [--size 1000000] [--unroll 1 4] [--baseline] \
-        [--fused]
+        [--fused] [--sweep]
     python bench/rebrac_speed.py --cost [--seeds 1 10 100]     # XLA's FLOP and byte counts per seed-update
 
 Runs on JAX's default backend (the GPU when there is one; JAX_PLATFORMS=cpu forces the CPU). Each row times whole
@@ -9,8 +9,10 @@ jitted epochs of 1000 updates after one warm-up epoch, excluding evaluation. `--
 process, an epoch with CORL's loop structure (a fori_loop with a per-update lax.cond between the full and the
 critic-only update) over the same networks and losses, so the gain from the scan structure is a ratio measured on
 the same card. `--fused` also times the critics' hidden layers as Pallas kernels (`rebrac.fused_critic`,
-offrl/fused.py) against XLA's kernels, in the same process. Speed does not depend on the data's values, so the
-dataset is random with hopper's shapes.
+offrl/fused.py) against XLA's kernels, in the same process. `--sweep` also times N members of a hyperparameter
+sweep (`--sweep rebrac.actor_bc_coef=... --sweep rebrac.critic_bc_coef=...`, offrl/sweep.py) in place of N
+seeds: the BC coefficients are per-member traced scalars instead of compiled constants, as a sweep run trains
+them. Speed does not depend on the data's values, so the dataset is random with hopper's shapes.
 
 `--cost` prints, instead of timing, the compiled program's own count (`cost_analysis()` of the backend it runs
 on) of FLOPs and bytes accessed per seed-update. It compiles an epoch of one group of policy_freq updates, because
@@ -26,10 +28,11 @@ import jax.numpy as jnp
 import numpy as np
 from timing import compiled_cost, time_epochs
 
-from algorithms.rebrac import ActorCritic, ReBRACParams, make_epoch
+from algorithms.rebrac import ActorCritic, ReBRACConfig, ReBRACParams, make_algorithm, make_epoch
 from offrl.datasets import Transitions
 from offrl.replay import sample_uniform
 from offrl.seeds import padded_rows, vmap_seeds
+from offrl.sweep import float_sweep
 
 OBS_DIM, ACTION_DIM = 11, 3
 
@@ -69,6 +72,35 @@ def corl_style_epoch(ac: ActorCritic, updates: int):
     return epoch
 
 
+class SweepMembers:
+    """ReBRAC's members as a sweep run trains them (offrl/sweep.py, offrl/training.py): each member's algorithm is
+    rebuilt inside the vmapped program from its row of the per-member arrays, so its BC coefficients are traced
+    scalars. The members cycle over a 3 x 2 grid; speed does not depend on the values."""
+
+    AXES = ("rebrac.actor_bc_coef=0.001,0.01,0.1", "rebrac.critic_bc_coef=0.01,0.1")
+
+    def __init__(self, batch_size: int, updates: int, unroll: int = 1):
+        self.config = ReBRACConfig(rebrac=ReBRACParams(batch_size=batch_size), updates_per_epoch=updates,
+                                   scan_unroll=unroll, sweep=list(self.AXES))
+        self.sweep = float_sweep(self.config, lambda c: make_algorithm(c, OBS_DIM, ACTION_DIM))
+
+    def keys(self, members: int):
+        """Per member: its PRNG key and its row of the per-member arrays, the grid cycled to `members` rows."""
+        rows = np.arange(members) % len(self.sweep.settings)
+        values = {name: jnp.asarray(column[rows * self.config.num_seeds])
+                  for name, column in self.sweep.values.items()}
+        return jax.vmap(jax.random.PRNGKey)(jnp.arange(members)), values
+
+    def init(self, member):
+        key, values = member
+        return self.sweep.build(values).init(key), values
+
+    def epoch(self, member_state, data):
+        state, values = member_state
+        state, info = self.sweep.build(values).epoch(state, data)
+        return (state, values), info
+
+
 def cost_per_seed_update(ac: ActorCritic, seeds: int, data: Transitions) -> dict[str, float]:
     """XLA's FLOP and byte counts per update and per row of the seed axis of `seeds` vmapped seeds (a single seed
     runs beside its copy, as training runs it, so it costs two rows)."""
@@ -90,6 +122,7 @@ def main() -> None:
     parser.add_argument("--unroll", type=int, nargs="+", default=[1])
     parser.add_argument("--baseline", action="store_true")
     parser.add_argument("--fused", action="store_true", help="also time the fused critic layers (rebrac.fused_critic)")
+    parser.add_argument("--sweep", action="store_true", help="also time sweep members (traced BC coefficients)")
     parser.add_argument("--cost", action="store_true", help="print XLA's FLOPs and bytes per seed-update, no timing")
     args = parser.parse_args()
     device = jax.devices()[0]
@@ -104,21 +137,25 @@ def main() -> None:
             cost = cost_per_seed_update(ac, seeds, data)
             print(f"| {seeds} | {cost['flops'] / 1e9:.3f} | {cost['bytes accessed'] / 1e6:.1f} |", flush=True)
         return
-    variants = [(f"scan, unroll {u}", ac, make_epoch(ac, args.updates, u)) for u in args.unroll]
+    seed_keys = lambda n: jax.vmap(jax.random.PRNGKey)(jnp.arange(n))
+    plain = lambda net, epoch: (lambda k: net.init(k, OBS_DIM, ACTION_DIM), epoch, seed_keys)
+    variants = [(f"scan, unroll {u}", plain(ac, make_epoch(ac, args.updates, u))) for u in args.unroll]
     if args.fused:
         fused = ActorCritic.create(ReBRACParams(batch_size=args.batch_size, fused_critic=True), ACTION_DIM)
-        variants += [(f"scan, unroll {u}, fused critic", fused, make_epoch(fused, args.updates, u))
+        variants += [(f"scan, unroll {u}, fused critic", plain(fused, make_epoch(fused, args.updates, u)))
                      for u in args.unroll]
+    if args.sweep:
+        for u in args.unroll:
+            members = SweepMembers(args.batch_size, args.updates, u)
+            variants.append((f"scan, unroll {u}, sweep members", (members.init, members.epoch, members.keys)))
     if args.baseline:
-        variants.append(("CORL-style fori_loop + lax.cond", ac, corl_style_epoch(ac, args.updates)))
+        variants.append(("CORL-style fori_loop + lax.cond", plain(ac, corl_style_epoch(ac, args.updates))))
     print("| loop | seeds | updates/s (each seed) | seed-updates/s | wall-clock vs 1 seed |")
     print("|---|---|---|---|---|")
-    for name, net, epoch in variants:
+    for name, (init, epoch, keys_of) in variants:
         one = None
         for seeds in args.seeds:
-            keys = jax.vmap(jax.random.PRNGKey)(jnp.arange(seeds))
-            seconds = time_epochs(lambda k, net=net: net.init(k, OBS_DIM, ACTION_DIM), epoch, keys, data,
-                                  args.epochs)
+            seconds = time_epochs(init, epoch, keys_of(seeds), data, args.epochs)
             one = one or (seconds if seeds == args.seeds[0] else None)
             rate = args.updates / seconds
             print(f"| {name} | {seeds} | {rate:,.0f} | {rate * seeds:,.0f} | {seconds / one:.2f}x |", flush=True)

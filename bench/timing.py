@@ -9,9 +9,11 @@ from offrl.seeds import padded_rows, vmap_seeds
 
 def warm_epoch(init, epoch, keys, data):
     """The jitted epoch of len(keys) vmapped seeds and the state after one warm-up epoch that compiled it. A single
-    seed runs beside a copy of itself, as training runs it (offrl/seeds.py); sharded keys come padded already."""
-    if len(keys) < len(padded_rows(len(keys))):
-        keys = keys[padded_rows(len(keys))]
+    seed runs beside a copy of itself, as training runs it (offrl/seeds.py); sharded keys come padded already.
+    `keys` may be a pytree of per-seed arrays (a sweep member's key and hyperparameters), as `init` takes it."""
+    rows = padded_rows(len(jax.tree.leaves(keys)[0]))
+    if len(rows) > len(jax.tree.leaves(keys)[0]):
+        keys = jax.tree.map(lambda x: x[rows], keys)
     state = jax.jit(vmap_seeds(init))(keys)
     fn = jax.jit(vmap_seeds(epoch, in_axes=(0, None)), donate_argnums=0)
     state, info = fn(state, data)
