@@ -32,7 +32,7 @@ from algorithms.rebrac import ActorCritic, ReBRACConfig, ReBRACParams, make_algo
 from offrl.datasets import Transitions
 from offrl.replay import sample_uniform
 from offrl.seeds import padded_rows, vmap_seeds
-from offrl.sweep import float_sweep
+from offrl.sweep import float_sweep, member_arrays
 
 OBS_DIM, ACTION_DIM = 11, 3
 
@@ -85,11 +85,11 @@ class SweepMembers:
         self.sweep = float_sweep(self.config, lambda c: make_algorithm(c, OBS_DIM, ACTION_DIM))
 
     def keys(self, members: int):
-        """Per member: its PRNG key and its row of the per-member arrays, the grid cycled to `members` rows."""
-        rows = np.arange(members) % len(self.sweep.settings)
-        values = {name: jnp.asarray(column[rows * self.config.num_seeds])
-                  for name, column in self.sweep.values.items()}
-        return jax.vmap(jax.random.PRNGKey)(jnp.arange(members)), values
+        """Per member: its PRNG key and its row of the per-member arrays, the grid cycled to `members` settings of
+        one seed each (the config's num_seeds is 1)."""
+        settings = self.sweep.settings
+        values = member_arrays(self.config, [settings[m % len(settings)] for m in range(members)])
+        return jax.vmap(jax.random.PRNGKey)(jnp.arange(members)), jax.tree.map(jnp.asarray, values)
 
     def init(self, member):
         key, values = member

@@ -11,9 +11,9 @@ def warm_epoch(init, epoch, keys, data):
     """The jitted epoch of len(keys) vmapped seeds and the state after one warm-up epoch that compiled it. A single
     seed runs beside a copy of itself, as training runs it (offrl/seeds.py); sharded keys come padded already.
     `keys` may be a pytree of per-seed arrays (a sweep member's key and hyperparameters), as `init` takes it."""
-    rows = padded_rows(len(jax.tree.leaves(keys)[0]))
-    if len(rows) > len(jax.tree.leaves(keys)[0]):
-        keys = jax.tree.map(lambda x: x[rows], keys)
+    seeds = len(jax.tree.leaves(keys)[0])
+    if seeds < len(padded_rows(seeds)):
+        keys = jax.tree.map(lambda x: x[padded_rows(seeds)], keys)
     state = jax.jit(vmap_seeds(init))(keys)
     fn = jax.jit(vmap_seeds(epoch, in_axes=(0, None)), donate_argnums=0)
     state, info = fn(state, data)

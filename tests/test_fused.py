@@ -29,8 +29,7 @@ def test_the_pallas_layer_matches_the_xla_layer():
 
 
 def test_the_pallas_layer_returns_the_preactivation_it_is_asked_for():
-    params = bench.layer_params(jax.random.PRNGKey(0), 2, 64)
-    x = jax.random.normal(jax.random.PRNGKey(1), (2, 32, 64))
+    x, params = bench.layer_inputs(2, 32, 64)
     y, z = fused.pallas_layer(x, *params, with_preactivation=True, interpret=True)
     np.testing.assert_allclose(z, jnp.einsum("mbk,mkn->mbn", x, params[0]) + params[1][:, None], atol=1e-5)
     np.testing.assert_allclose(y, fused.xla_layer(x, *params), atol=1e-5)
@@ -52,8 +51,7 @@ def test_the_xla_layer_is_the_networks_hidden_layer():
 def test_the_fused_layers_gradient_is_the_xla_layers():
     """The custom VJP (LayerNorm and ReLU from the saved pre-activation, then the GEMM's two products) against
     autodiff of the XLA layer, for every input, under a loss that weights outputs unevenly."""
-    params = bench.layer_params(jax.random.PRNGKey(0), 2, 64)
-    x = jax.random.normal(jax.random.PRNGKey(1), (2, 32, 64))
+    x, params = bench.layer_inputs(2, 32, 64)
     weights = jax.random.normal(jax.random.PRNGKey(2), (2, 32, 64))
     grads = [jax.grad(lambda *a, layer=layer: (layer(*a) * weights).sum(), argnums=range(5))(x, *params)
              for layer in (fused.fused_hidden_layer, fused.xla_layer)]
