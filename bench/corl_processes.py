@@ -270,16 +270,14 @@ def run_processes(args, n: int, stubs: str, out: str) -> list[list[tuple[float, 
 
 def ours(args, seeds: int) -> float:
     """Seed-updates/s of this project's ReBRAC for `seeds` vmapped seeds, timed as bench/rebrac_speed.py does."""
-    import jax
-    import jax.numpy as jnp
     from rebrac_speed import ACTION_DIM, OBS_DIM, random_dataset
-    from timing import time_epochs
+    from timing import first_keys, time_epochs
 
     from algorithms.rebrac import ActorCritic, ReBRACParams, make_epoch
 
     data = random_dataset(args.size)
     ac = ActorCritic.create(ReBRACParams(batch_size=args.batch_size), ACTION_DIM)
-    keys = jax.vmap(jax.random.PRNGKey)(jnp.arange(seeds))
+    keys = first_keys(seeds)
     seconds = time_epochs(lambda k: ac.init(k, OBS_DIM, ACTION_DIM), make_epoch(ac, args.updates), keys, data,
                           max(1, args.epochs - 2))
     return seeds * args.updates / seconds

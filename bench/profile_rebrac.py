@@ -18,11 +18,10 @@ import time
 from collections import defaultdict
 
 import jax
-import jax.numpy as jnp
 import optax
 from jax.profiler import ProfileData
 from rebrac_speed import ACTION_DIM, OBS_DIM, random_dataset
-from timing import warm_epoch
+from timing import first_keys, warm_epoch
 
 from algorithms.rebrac import ActorCritic, ReBRACParams, make_epoch
 
@@ -45,7 +44,7 @@ def device_kernels(trace_dir: str) -> list[tuple[str, float]]:
 
 
 def profile(name: str, ac: ActorCritic, seeds: int, updates: int, data, trace_dir: str, top: int) -> None:
-    keys = jax.vmap(jax.random.PRNGKey)(jnp.arange(seeds))
+    keys = first_keys(seeds)
     fn, state = warm_epoch(lambda k: ac.init(k, OBS_DIM, ACTION_DIM), make_epoch(ac, updates), keys, data)
     tic = time.perf_counter()
     state, info = fn(state, data)

@@ -26,7 +26,7 @@ import argparse
 import jax
 import jax.numpy as jnp
 import numpy as np
-from timing import compiled_cost, time_epochs
+from timing import compiled_cost, first_keys, time_epochs
 
 from algorithms.rebrac import ActorCritic, ReBRACConfig, ReBRACParams, make_algorithm, make_epoch
 from offrl.datasets import Transitions
@@ -89,7 +89,7 @@ class SweepMembers:
         one seed each (the config's num_seeds is 1)."""
         settings = self.sweep.settings
         values = member_arrays(self.config, [settings[m % len(settings)] for m in range(members)])
-        return jax.vmap(jax.random.PRNGKey)(jnp.arange(members)), jax.tree.map(jnp.asarray, values)
+        return first_keys(members), jax.tree.map(jnp.asarray, values)
 
     def init(self, member):
         key, values = member
@@ -104,7 +104,7 @@ class SweepMembers:
 def cost_per_seed_update(ac: ActorCritic, seeds: int, data: Transitions) -> dict[str, float]:
     """XLA's FLOP and byte counts per update and per row of the seed axis of `seeds` vmapped seeds (a single seed
     runs beside its copy, as training runs it, so it costs two rows)."""
-    keys = jax.vmap(jax.random.PRNGKey)(jnp.arange(seeds))[padded_rows(seeds)]
+    keys = first_keys(seeds)[padded_rows(seeds)]
     obs_dim, action_dim = data.observations.shape[-1], data.actions.shape[-1]
     state = jax.jit(vmap_seeds(lambda k: ac.init(k, obs_dim, action_dim)))(keys)
     group = make_epoch(ac, ac.p.policy_freq)
@@ -137,8 +137,7 @@ def main() -> None:
             cost = cost_per_seed_update(ac, seeds, data)
             print(f"| {seeds} | {cost['flops'] / 1e9:.3f} | {cost['bytes accessed'] / 1e6:.1f} |", flush=True)
         return
-    seed_keys = lambda n: jax.vmap(jax.random.PRNGKey)(jnp.arange(n))
-    plain = lambda net, epoch: (lambda k: net.init(k, OBS_DIM, ACTION_DIM), epoch, seed_keys)
+    plain = lambda net, epoch: (lambda k: net.init(k, OBS_DIM, ACTION_DIM), epoch, first_keys)
     variants = [(f"scan, unroll {u}", plain(ac, make_epoch(ac, args.updates, u))) for u in args.unroll]
     if args.fused:
         fused = ActorCritic.create(ReBRACParams(batch_size=args.batch_size, fused_critic=True), ACTION_DIM)

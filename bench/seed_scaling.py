@@ -13,9 +13,8 @@ not the speed.
 import argparse
 
 import jax
-import jax.numpy as jnp
 from rebrac_speed import ACTION_DIM, OBS_DIM, random_dataset
-from timing import time_epochs
+from timing import first_keys, time_epochs
 
 from algorithms.rebrac import ActorCritic, ReBRACParams, make_epoch
 from offrl.seeds import seed_placement
@@ -43,7 +42,7 @@ def main() -> None:
             continue
         seeds = args.seeds_per_device * d
         placement = seed_placement(seeds, d)
-        keys = placement.seeds(placement.pad(jax.vmap(jax.random.PRNGKey)(jnp.arange(seeds))))
+        keys = placement.seeds(placement.pad(first_keys(seeds)))
         seconds = time_epochs(lambda k: ac.init(k, OBS_DIM, ACTION_DIM), epoch, keys, placement.replicated(data),
                               args.epochs)
         rate = seeds * args.updates / seconds
