@@ -37,9 +37,11 @@ rates. Processes start, load data and compile at slightly different times, so a 
 while others are not yet (or no longer) training; the last two columns count only the updates done while every
 process was in its timed epochs (each epoch's updates spread evenly over its interval), which is the figure to
 trust when the two totals differ. Children run with XLA_PYTHON_CLIENT_PREALLOCATE=false (unless the environment
-sets it) so that N of them fit on one GPU. `--ours` then times, in this process and after the children are done,
-this project's vmapped ReBRAC (bench/rebrac_speed.py's timing) for N seeds at the same sizes, so the ratio comes
-from the same call.
+sets it) so that N of them fit on one GPU. `--ours` then times, in this process, once the N children have exited
+and before the next N start, this project's vmapped ReBRAC (bench/rebrac_speed.py's timing) for N seeds at the
+same sizes, so each ratio comes from the same call and a run cut short (a lease's end, `timeout`) keeps the rows
+it finished, ours beside CORL's. This process then holds its own small GPU context while later children run; it
+does no work then, and it does not preallocate either.
 """
 
 import argparse
@@ -295,6 +297,8 @@ def main() -> None:
     parser.add_argument("--ours", action="store_true", help="also time this project's vmapped ReBRAC, N seeds")
     parser.add_argument("--out", help="keep the children's logs here (default: a temporary folder)")
     args = parser.parse_args()
+    # this process times ours between the CORL runs, so it must not take most of the GPU's memory from them
+    os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
     if args.epochs < 3:
         parser.error("--epochs must be at least 3: epoch 0 compiles and is followed by an evaluation")
     if args.ours:  # found out now, not after the CORL processes ran
@@ -322,27 +326,26 @@ def main() -> None:
         print(f"device: {probe.stdout.strip()}; CORL's {os.path.basename(args.corl_script)} as N processes; "
               f"dataset {args.size} transitions; batch {args.batch_size}; {args.updates} updates per epoch; "
               f"{args.epochs} epochs, {args.epochs - 2} timed")
+        ours_columns = " ours, N vmapped seeds: seed-updates/s | ours / CORL |" if args.ours else ""
         print("| processes | updates/s per process (min-max) | seed-updates/s total | all running (s) "
-              "| seed-updates/s, all running |\n|---|---|---|---|---|", flush=True)
-        totals = {}
+              f"| seed-updates/s, all running |{ours_columns}\n|---|---|---|---|---|{'---|---|' if args.ours else ''}",
+              flush=True)
         for n in args.processes:
             tic = time.perf_counter()
             per_process = run_processes(args, n, stubs, out)
             rates = [rate(iv) for iv in per_process]
             seconds, done = common_window(per_process)
-            totals[n] = sum(rates)
             window = f"{seconds:.1f} | {done / seconds:,.0f}" if seconds > 0 else "0 | -"
+            mine = ""
+            if args.ours:
+                seed_updates = ours(args, n)
+                mine = f" {seed_updates:,.0f} | {seed_updates / sum(rates):.2f}x |"
             print(f"| {n} | {sum(rates) / n:,.0f} ({min(rates):,.0f}-{max(rates):,.0f}) | {sum(rates):,.0f} | "
-                  f"{window} |", flush=True)
+                  f"{window} |{mine}", flush=True)
             rss = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 2**20
-            print(f"<!-- {n} processes: {time.perf_counter() - tic:.0f} s wall-clock, start to last exit; largest "
-                  f"child so far {rss:.1f} GiB resident -->", flush=True)
-    if args.ours:
-        print("\n| seeds | CORL, N processes: seed-updates/s | ours, N vmapped seeds: seed-updates/s | ours / CORL |"
-              "\n|---|---|---|---|", flush=True)
-        for n in args.processes:
-            mine = ours(args, n)
-            print(f"| {n} | {totals[n]:,.0f} | {mine:,.0f} | {mine / totals[n]:.2f}x |", flush=True)
+            print(f"<!-- {n} processes: {time.perf_counter() - tic:.0f} s wall-clock, start to last exit"
+                  f"{', then ours' if args.ours else ''}; largest child so far {rss:.1f} GiB resident -->",
+                  flush=True)
 
 
 if __name__ == "__main__":

@@ -5,7 +5,7 @@
 #
 # Steps, in the order of what matters most when a lease is short (SKIP="name ..." leaves steps out):
 #   fused_check     bench/fused_layer.py --check: the Pallas critic layer against XLA's on this GPU
-#   corl            bench/corl_processes.py: CORL's own ReBRAC as 1, 10, 30 processes, then ours at 1, 10, 30 seeds
+#   corl            bench/corl_processes.py: CORL's own ReBRAC as 1, 10, 30 processes, ours at N seeds after each N
 #                   (needs CORL_SCRIPT, CORL's algorithms/offline/rebrac.py; see that bench's docstring)
 #   rebrac_speed    bench/rebrac_speed.py --fused --sweep: seeds, fused critic layers and sweep members
 #   morebrac_speed  bench/morebrac_speed.py: MoReBRAC's hybrid epochs against ReBRAC's, sensitivity scopes window
