@@ -18,7 +18,9 @@ them. Speed does not depend on the data's values, so the dataset is random with 
 on) of FLOPs and bytes accessed per seed-update. It compiles an epoch of one group of policy_freq updates, because
 XLA counts a loop's body once whatever its trip count. Multiplied by a measured seed-updates/s, these say how
 close a run comes to the card's compute and memory rates; the byte count is that of the compiler's own fusions,
-an estimate of memory traffic, not a measurement of it.
+an estimate of memory traffic, not a measurement of it. The count runs on a dataset of one batch of rows, not
+`--size`: XLA's CPU count charges a batch's gather with the whole array it gathers from (a 1M-row dataset adds
+30 MB per seed-update at 1 seed and 6 MB at 10), whereas the card reads only the batch's rows.
 """
 
 import argparse
@@ -128,15 +130,17 @@ def main() -> None:
     device = jax.devices()[0]
     print(f"device: {device.platform} {device.device_kind}; jax {jax.__version__}; dataset {args.size} "
           f"transitions; batch {args.batch_size}; {args.updates} updates per epoch; {args.epochs} timed epochs")
-    data = random_dataset(args.size)
     ac = ActorCritic.create(ReBRACParams(batch_size=args.batch_size), ACTION_DIM)
     if args.cost:
+        print(f"(--cost counts on a dataset of one batch, {args.batch_size} rows: see this script's docstring)")
         print("| seeds | GFLOP per seed-update | MB accessed per seed-update |")
         print("|---|---|---|")
+        one_batch = random_dataset(args.batch_size)
         for seeds in args.seeds:
-            cost = cost_per_seed_update(ac, seeds, data)
+            cost = cost_per_seed_update(ac, seeds, one_batch)
             print(f"| {seeds} | {cost['flops'] / 1e9:.3f} | {cost['bytes accessed'] / 1e6:.1f} |", flush=True)
         return
+    data = random_dataset(args.size)
     plain = lambda net, epoch: (lambda k: net.init(k, OBS_DIM, ACTION_DIM), epoch, first_keys)
     variants = [(f"scan, unroll {u}", plain(ac, make_epoch(ac, args.updates, u))) for u in args.unroll]
     if args.fused:
