@@ -3,15 +3,13 @@
 import time
 
 import jax
-import jax.numpy as jnp
 
-from offrl.seeds import padded_rows, vmap_seeds
+from offrl.seeds import keys_of_seeds, padded_rows, vmap_seeds
 
 
 def first_keys(seeds: int) -> jax.Array:
-    """PRNGKey(0) .. PRNGKey(seeds - 1): the keys of seeds 0 .. seeds - 1 of a run whose seed is 0
-    (offrl.seeds.seed_keys), so every bench times the seeds a run trains."""
-    return jax.vmap(jax.random.PRNGKey)(jnp.arange(seeds))
+    """The keys of seeds 0 .. seeds - 1 of a run whose seed is 0, so every bench times the seeds a run trains."""
+    return keys_of_seeds(0, seeds)
 
 
 def warm_epoch(init, epoch, keys, data):

@@ -29,9 +29,15 @@ from offrl.config import ConfigError
 MIN_SEEDS_PER_PROGRAM = 2
 
 
+def keys_of_seeds(seed: int, num_seeds: int) -> jax.Array:
+    """PRNGKey(seed) .. PRNGKey(seed + num_seeds - 1): seed k of a run is PRNGKey(seed + k), whatever num_seeds is,
+    so runs of different sizes agree per seed."""
+    return jax.vmap(jax.random.PRNGKey)(jnp.arange(seed, seed + num_seeds))
+
+
 def seed_keys(config) -> jax.Array:
-    """Seed k of a run is PRNGKey(seed + k), whatever num_seeds is: runs of different sizes agree per seed."""
-    return jax.vmap(jax.random.PRNGKey)(jnp.arange(config.seed, config.seed + config.num_seeds))
+    """The keys of a run's seeds: keys_of_seeds of its seed and num_seeds."""
+    return keys_of_seeds(config.seed, config.num_seeds)
 
 
 def vmap_seeds(fn: Callable, in_axes: tuple | int = 0) -> Callable:
