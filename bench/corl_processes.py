@@ -40,8 +40,8 @@ trust when the two totals differ. Children run with XLA_PYTHON_CLIENT_PREALLOCAT
 sets it) so that N of them fit on one GPU. `--ours` then times, in this process, once the N children have exited
 and before the next N start, this project's vmapped ReBRAC (bench/rebrac_speed.py's timing) for N seeds at the
 same sizes, so each ratio comes from the same call and a run cut short (a lease's end, `timeout`) keeps the rows
-it finished, ours beside CORL's. This process then holds its own small GPU context while later children run; it
-does no work then, and it does not preallocate either.
+it finished, ours beside CORL's. This process holds its own GPU context and ours' dataset (built once) while the
+children run; it does no work then, and it does not preallocate either.
 """
 
 import argparse
@@ -270,14 +270,14 @@ def run_processes(args, n: int, stubs: str, out: str) -> list[list[tuple[float, 
     return per_process
 
 
-def ours(args, seeds: int) -> float:
-    """Seed-updates/s of this project's ReBRAC for `seeds` vmapped seeds, timed as bench/rebrac_speed.py does."""
-    from rebrac_speed import ACTION_DIM, OBS_DIM, random_dataset
+def ours(args, seeds: int, data) -> float:
+    """Seed-updates/s of this project's ReBRAC for `seeds` vmapped seeds on `data` (rebrac_speed.random_dataset of
+    `--size` rows), timed as bench/rebrac_speed.py does."""
+    from rebrac_speed import ACTION_DIM, OBS_DIM
     from timing import first_keys, time_epochs
 
     from algorithms.rebrac import ActorCritic, ReBRACParams, make_epoch
 
-    data = random_dataset(args.size)
     ac = ActorCritic.create(ReBRACParams(batch_size=args.batch_size), ACTION_DIM)
     keys = first_keys(seeds)
     seconds = time_epochs(lambda k: ac.init(k, OBS_DIM, ACTION_DIM), make_epoch(ac, args.updates), keys, data,
@@ -330,17 +330,22 @@ def main() -> None:
         print("| processes | updates/s per process (min-max) | seed-updates/s total | all running (s) "
               f"| seed-updates/s, all running |{ours_columns}\n|---|---|---|---|---|{'---|---|' if args.ours else ''}",
               flush=True)
+        if args.ours:  # one dataset for every N of ours
+            from rebrac_speed import random_dataset
+
+            ours_data = random_dataset(args.size)
         for n in args.processes:
             tic = time.perf_counter()
             per_process = run_processes(args, n, stubs, out)
             rates = [rate(iv) for iv in per_process]
+            total = sum(rates)
             seconds, done = common_window(per_process)
             window = f"{seconds:.1f} | {done / seconds:,.0f}" if seconds > 0 else "0 | -"
             mine = ""
             if args.ours:
-                seed_updates = ours(args, n)
-                mine = f" {seed_updates:,.0f} | {seed_updates / sum(rates):.2f}x |"
-            print(f"| {n} | {sum(rates) / n:,.0f} ({min(rates):,.0f}-{max(rates):,.0f}) | {sum(rates):,.0f} | "
+                seed_updates = ours(args, n, ours_data)
+                mine = f" {seed_updates:,.0f} | {seed_updates / total:.2f}x |"
+            print(f"| {n} | {total / n:,.0f} ({min(rates):,.0f}-{max(rates):,.0f}) | {total:,.0f} | "
                   f"{window} |{mine}", flush=True)
             rss = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 2**20
             print(f"<!-- {n} processes: {time.perf_counter() - tic:.0f} s wall-clock, start to last exit"
