@@ -19,8 +19,8 @@ on) of FLOPs and bytes accessed per seed-update. It compiles an epoch of one gro
 XLA counts a loop's body once whatever its trip count. Multiplied by a measured seed-updates/s, these say how
 close a run comes to the card's compute and memory rates; the byte count is that of the compiler's own fusions,
 an estimate of memory traffic, not a measurement of it. The count runs on a dataset of one batch of rows, not
-`--size`: XLA's CPU count charges a batch's gather with the whole array it gathers from (a 1M-row dataset adds
-30 MB per seed-update at 1 seed and 6 MB at 10), whereas the card reads only the batch's rows.
+`--size`: XLA's CPU count charges a batch's gather with the whole array it gathers from, whereas the card reads
+only the batch's rows (docs/benchmarks.md, "XLA's count on the GPU", gives the size of the difference).
 """
 
 import argparse
