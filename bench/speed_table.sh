@@ -11,6 +11,8 @@
 #   morebrac_speed  bench/morebrac_speed.py: MoReBRAC's hybrid epochs against ReBRAC's, sensitivity scopes window
 #                   and last (needs DATA, a D4RL-format hopper file; its stage 1 is a short one, cached in OUT/wm)
 #   fused_layer     bench/fused_layer.py: one critic layer as XLA's kernels against one Pallas kernel
+# Smaller runs for a shorter lease: SEEDS (rebrac_speed's seed counts, default "1 10 30"), CORL_PROCS (corl's process
+# counts, default "1 10 30") and CORL_EPOCHS (its --epochs per process, default 6; the first two are not timed).
 # OUT/progress says when each step started and its exit status (124: it hit its limit); OUT/DONE marks the end.
 # TOY=1 runs every step at toy sizes, which checks the script on a CPU in a few minutes; its figures mean nothing.
 set -u
