@@ -148,6 +148,7 @@ def test_refuses_different_datasets_in_one_cell(tmp_path):
         group_cells(find_runs([tmp_path]))
     assert str(a) in str(error.value) and str(b) in str(error.value)
     assert "hopper-medium-v2 / ReBRAC" in str(error.value)
+    assert "move the others out of the folders given" in str(error.value)  # and what to do about it
 
 
 def test_refuses_different_update_counts_in_one_cell(tmp_path):
@@ -171,10 +172,10 @@ def test_refuses_a_final_evaluation_at_other_updates(tmp_path):
 def test_refuses_other_settings_and_repeated_seeds(tmp_path):
     write_run(tmp_path, "a", "rebrac", [50])
     write_run(tmp_path, "b", "rebrac", [60], seed=1, eval_episodes=3)
-    with pytest.raises(TableError, match="different settings.*eval_episodes=3"):
+    with pytest.raises(TableError, match="different settings.*eval_episodes=3.*move the others out"):
         group_cells(find_runs([tmp_path / "a", tmp_path / "b"]))
     write_run(tmp_path, "c", "rebrac", [70, 80], seed=0)
-    with pytest.raises(TableError, match="seed 0 is in both"):
+    with pytest.raises(TableError, match="seed 0 is in both.*give only one of them"):
         group_cells(find_runs([tmp_path / "a", tmp_path / "c"]))
 
 
