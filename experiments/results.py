@@ -9,7 +9,7 @@ lists them) and the dataset from `config.yaml`, the final scores from `final_sco
 Pooling rule: several run folders may fill one cell (seeds split over runs or machines); their seeds are pooled
 when the runs agree on every resolved config field except `POOL_IGNORES` (seeds and bookkeeping) and no seed
 appears twice; the cell's mean and std (ddof 0, as final_scores.json) are then over all pooled seeds. Otherwise
-the cell is refused with an error that names the runs and asks for the folders of only one kind of them: first for
+the cell is refused, and the error names the runs and how to leave all but one kind of them out: first for
 different datasets (`dataset` or `dataset_path` differ as written), then for different update counts (`num_epochs`
 x `updates_per_epoch`, or the updates of the final evaluation), then for any other setting.
 
@@ -40,8 +40,8 @@ from offrl.plotting import eval_curve
 POOL_IGNORES = {"seed", "num_seeds", "output_dir", "run_name", "wandb_mode", "wandb_project", "resume",
                 "scan_unroll", "num_devices", "time_limit_minutes", "world_model.cache_dir",
                 "world_model.lstm_schedule", "rebrac.fused_critic"}
-# What to do when a cell is refused: a table pools only runs that agree, so the user picks which of them it shows.
-KEEP_ONE = "give only the folders of one of them, or move the others out of the folders given"
+# The remedy a refused cell names: the tables never choose between runs that disagree, the user does.
+_KEEP_ONE = "give only the folders of one of them, or move the others out of the folders given"
 _D4RL_FILE = re.compile(r"^(?P<env>[a-z0-9]+)_(?P<type>[a-z_]+)-(?P<version>v\d+)$")  # hopper_medium_replay-v2
 
 
@@ -269,18 +269,18 @@ class Cell:
         datasets = [f"dataset={run.config.get('dataset')!r}, dataset_path={run.config.get('dataset_path')!r}"
                     for run in runs]
         if len(set(datasets)) > 1:
-            raise TableError(f"{self.label}: runs of different datasets in one cell: {names(datasets)}; {KEEP_ONE}")
+            raise TableError(f"{self.label}: runs of different datasets in one cell: {names(datasets)}; {_KEEP_ONE}")
         updates = [run.updates for run in runs]
         if len(set(updates)) > 1:
             shown = [f"{a} updates configured, final evaluation at {b}" for a, b in updates]
             raise TableError(f"{self.label}: runs of different update counts in one cell: {names(shown)}; "
-                             f"keep one count (--updates N), or {KEEP_ONE}")
+                             f"keep one count (--updates N), or {_KEEP_ONE}")
         flats = [{k: v for k, v in flatten_config(run.config).items() if k not in POOL_IGNORES
                   and not (k == "sweep" and not v)} for run in runs]  # no sweep: as folders written before it
         differing = sorted(k for k in set().union(*flats) if len({repr(f.get(k)) for f in flats}) > 1)
         if differing:
             shown = [", ".join(f"{k}={f.get(k)!r}" for k in differing) for f in flats]
-            raise TableError(f"{self.label}: runs with different settings in one cell: {names(shown)}; {KEEP_ONE} "
+            raise TableError(f"{self.label}: runs with different settings in one cell: {names(shown)}; {_KEEP_ONE} "
                              f"(a --sweep run's settings are tabled by `tables sweep`, a row each)")
         seen = {}
         for run in runs:
