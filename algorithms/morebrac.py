@@ -14,8 +14,11 @@ keeps its own normalisation) learns from a replay buffer of three parts,
 
 For the first W = `warmup_updates` updates batches are offline only; after that every batch holds exact counts of
 offline / synthetic / salient rows (60 / 30 / 10 % by default) and a synthesis round runs every N =
-`synth_every` updates inside the same jitted scan as the updates: `rollouts` rollouts of `rollout_length` steps of
-the current actor, vetted by `world_model.rollouts`. Seeds are vmapped as in ReBRAC.
+`synth_every` updates inside the same jitted scan as the updates: `rollouts` rollouts of the current actor advance
+`rollout_length` steps, vetted by `world_model.rollouts`. With `rollout_start: reset` (the default, the paper's
+algorithm box) they are trajectories from episode starts that live across rounds until E_max truncates them, the
+state is terminal or the time limit is reached (the live rollouts are part of the state, so a checkpoint keeps
+them); `window` starts fresh H-step branches from real windows every round. Seeds are vmapped as in ReBRAC.
 
 Ablations (the paper's table, one flag each): `use_vae` (manifold filter, truncation and with them the penalty),
 `use_mc_dropout`, `use_sensitivity`, `use_reward_penalty`, `use_prb` (false: synthetic data in one uniform buffer,
@@ -36,20 +39,24 @@ from algorithms.rebrac import REBRAC_SWEEPABLE, ActorCritic, ReBRACParams, ReBRA
 from offrl.cli import run_main
 from offrl.config import FieldError, TrainConfig, at_least, in_range, load_config, one_of
 from offrl.datasets import StateNormalizer, Transitions, load_arrays
-from offrl.envs import EnvSpec
+from offrl.envs import EnvSpec, normalized_score
 from offrl.replay import RingBuffer, sample_uniform
 from offrl.sweep import Sweep, member_arrays, setting_folder, settings, with_values
 from offrl.training import Algorithm, load_training_data, train
+from world_model.dynamics import DynamicsSpec
 from world_model.rollouts import (
+    ROLLOUT_STARTS,
     PolicyView,
+    Rollouts,
     RolloutSettings,
     Simulator,
     VettingSwitches,
+    age_labels,
     calibration_statistics,
     synthesize,
 )
 from world_model.sequences import Trajectories, make_trajectories, trajectory_arrays
-from world_model.train import WorldModelConfig, world_model_for
+from world_model.train import WorldModelConfig, dynamics_spec, world_model_for
 from world_model.vetting import SENSITIVITY_SCOPES, SENSITIVITY_STATISTICS, Thresholds, calibrate, parse_threshold
 
 
@@ -57,8 +64,10 @@ from world_model.vetting import SENSITIVITY_SCOPES, SENSITIVITY_STATISTICS, Thre
 class MoReBRACParams:
     warmup_updates: int = 100_000  # W: offline-only updates first (a multiple of updates_per_epoch)
     synth_every: int = 1000  # N: updates between synthesis rounds
-    rollouts: int = 10_000  # B: rollouts per synthesis round
-    rollout_length: int = 5  # H
+    rollouts: int = 10_000  # B: rollouts advanced per synthesis round
+    rollout_length: int = 5  # H: steps each advances per round
+    rollout_start: str = "reset"  # "reset": trajectories from episode starts, carried across rounds until E_max,
+    # a terminal state or the time limit ends them; "window": H-step branches from uniformly drawn real windows
     exploration_noise: float = 0.1  # std of Gaussian noise on the policy's rollout actions
     synthetic_capacity: int = 1_000_000
     salient_capacity: int = 100_000
@@ -95,6 +104,7 @@ class MoReBRACParams:
                                        f"{str(error).split(': ', 1)[1]}") from None
         one_of(self, "sensitivity_statistic", SENSITIVITY_STATISTICS)
         one_of(self, "sensitivity_scope", SENSITIVITY_SCOPES)
+        one_of(self, "rollout_start", ROLLOUT_STARTS)
         for name in ("synth_every", "rollouts", "rollout_length", "synthetic_capacity", "salient_capacity",
                      "perturbations", "mc_passes", "calibration_windows"):
             at_least(self, name, 1)
@@ -145,6 +155,7 @@ class MoReBRACState(NamedTuple):
     agent: ReBRACState
     synthetic: RingBuffer
     salient: RingBuffer
+    rollouts: Rollouts  # the live rollouts of reset starts (none for window starts)
 
 
 def check_schedule_fits(config: TrainConfig, p: MoReBRACParams, name: str, r, section: str) -> None:
@@ -215,23 +226,29 @@ def vetting_switches(p: MoReBRACParams, every_check: bool = False) -> VettingSwi
                            p.mc_passes, p.K_pen, p.sensitivity_statistic, p.sensitivity_scope)
 
 
-def rollout_settings(p: MoReBRACParams, thresholds: Thresholds) -> RolloutSettings:
-    """A synthesis round's rollouts and vetting: `p`'s counts, noise and checks with the calibrated thresholds."""
-    return RolloutSettings(p.rollouts, p.rollout_length, p.exploration_noise, thresholds, vetting_switches(p))
+def rollout_settings(p: MoReBRACParams, thresholds: Thresholds, env: EnvSpec) -> RolloutSettings:
+    """A synthesis round's rollouts and vetting: `p`'s counts, noise, starts and checks with the calibrated
+    thresholds; reset trajectories end at the environment's time limit at the latest."""
+    return RolloutSettings(p.rollouts, p.rollout_length, p.exploration_noise, thresholds, vetting_switches(p),
+                           p.rollout_start, env.max_episode_steps)
 
 
 def make_morebrac(config: MoReBRACConfig, env: EnvSpec, thresholds: Thresholds, normalizer: StateNormalizer, *,
                   ac: ActorCritic | None = None, p: MoReBRACParams | None = None,
-                  name: str = "morebrac") -> Algorithm:
+                  name: str = "morebrac", dynamics: DynamicsSpec | None = None) -> Algorithm:
     """MoReBRAC's algorithm for a dataset of `env`, whose states the policy sees normalised by `normalizer`, with
     the vetting thresholds calibrated on it; its epochs read a `MoReBRACData`. `ac` (any ActorCritic, e.g.
     TD3+BC's) and `p` replace ReBRAC's and the `morebrac` section, which is how MORE (algorithms/more.py) reuses
-    this loop."""
+    this loop. `dynamics` is the simulator's spec (the live rollouts' shapes), by default the config's
+    `world_model` section's."""
     p = p or config.morebrac
     obs_dim, action_dim = env.obs_dim, env.action_dim
     ac = ac or ActorCritic.create(config.rebrac, action_dim)
     r = ac.p
-    settings = rollout_settings(p, thresholds)
+    settings = rollout_settings(p, thresholds, env)
+    dynamics = dynamics or dynamics_spec(config.world_model, obs_dim, action_dim)
+    live = p.rollouts if p.rollout_start == "reset" else 0
+    ages = age_labels(settings.time_limit if p.rollout_start == "reset" else p.rollout_length)
     policy = PolicyView(ac.actor.apply, jnp.asarray(normalizer.mean), jnp.asarray(normalizer.std))
     if config.updates_per_epoch % p.synth_every:
         raise ValueError(f"updates_per_epoch ({config.updates_per_epoch}) must be a multiple of "
@@ -246,20 +263,22 @@ def make_morebrac(config: MoReBRACConfig, env: EnvSpec, thresholds: Thresholds, 
     def init(key):
         return MoReBRACState(ac.init(key, obs_dim, action_dim),
                              RingBuffer.empty(p.synthetic_capacity, obs_dim, action_dim),
-                             RingBuffer.empty(p.salient_capacity, obs_dim, action_dim))
+                             RingBuffer.empty(p.salient_capacity, obs_dim, action_dim),
+                             Rollouts.fresh(dynamics, live))
 
     def warmup_epoch(state: MoReBRACState, data: MoReBRACData):
         agent, info = offline_epoch(state.agent, data.offline)
         return state._replace(agent=agent), info
 
     def synthesis_round(state: MoReBRACState, data: MoReBRACData, key):
-        batch = synthesize(data.simulator, data.trajectories, policy, state.agent.actor.params, key, settings)
+        batch, rollouts = synthesize(data.simulator, data.trajectories, policy, state.agent.actor.params, key,
+                                     settings, state.rollouts)
         synthetic = state.synthetic.add(batch.transitions, batch.valid)
         salient = state.salient
         if p.use_prb and p.hybrid_sampling:
             salient = salient.add(batch.transitions,
                                   salient_mask(batch.transitions.rewards, batch.valid, p.salient_quantile))
-        return state._replace(synthetic=synthetic, salient=salient), batch.stats
+        return state._replace(synthetic=synthetic, salient=salient, rollouts=rollouts), batch.stats
 
     def hybrid_epoch(state: MoReBRACState, data: MoReBRACData):
         groups = p.synth_every // r.policy_freq
@@ -277,10 +296,13 @@ def make_morebrac(config: MoReBRACConfig, env: EnvSpec, thresholds: Thresholds, 
             return state._replace(agent=agent), (jax.tree.map(jnp.mean, info), stats)
 
         state, (info, stats) = jax.lax.scan(chunk, state, length=config.updates_per_epoch // p.synth_every)
-        per_step = {k.removesuffix("_per_step"): v.sum(0) for k, v in stats.items() if k.endswith("_per_step")}
-        totals = {k: v.sum() for k, v in stats.items() if not k.endswith("_per_step")}
+        per_age = {k.removesuffix("_per_age"): v.sum(0) for k, v in stats.items() if k.endswith("_per_age")}
+        totals = {k: v.sum() for k, v in stats.items() if not k.endswith("_per_age")}
         candidates = jnp.maximum(totals["candidates"], 1)
         accepted = jnp.maximum(totals["accepted"], 1)
+        finished = jnp.maximum(totals["finished"], 1)
+        rounds = config.updates_per_epoch // p.synth_every
+        mean_return = totals["finished_return"] / finished
         metrics = {
             **jax.tree.map(jnp.mean, info),
             "synth/acceptance_rate": totals["accepted"] / candidates,
@@ -293,12 +315,23 @@ def make_morebrac(config: MoReBRACConfig, env: EnvSpec, thresholds: Thresholds, 
             "synth/candidates": totals["candidates"].astype(jnp.float32),
             "synth/synthetic_fill": state.synthetic.fill.astype(jnp.float32),
             "synth/salient_fill": state.salient.fill.astype(jnp.float32),
+            # Trajectories that ended in this epoch's rounds (by E_max, a terminal state or the time limit; window
+            # starts also end every rollout at the round's end): their length and their return in the model.
+            "synth/finished_trajectories": totals["finished"].astype(jnp.float32),
+            "synth/terminal_share": totals["finished_terminal"] / finished,
+            "synth/mean_trajectory_length": totals["finished_length"] / finished,
+            "synth/mean_model_return": mean_return,  # 0 (as the length) in an epoch where none ended
+            "synth/mean_model_score": jnp.where(totals["finished"] > 0, normalized_score(env, mean_return), 0.0),
+            # the live reset rollouts' mean age at the end of a round (0 for window starts)
+            "synth/live_mean_age": totals["live_age_sum"] / (max(live, 1) * rounds),
         }
-        live = jnp.maximum(per_step["candidates"], 1)
-        for h in range(p.rollout_length):  # rollout step h: thresholds were calibrated on real windows (step 0)
-            for stat, label in (("accepted", "acceptance"), ("pass_manifold", "manifold_pass"),
-                                ("pass_sensitivity", "sensitivity_pass"), ("pass_mc", "mc_dropout_pass")):
-                metrics[f"synth/step{h}_{label}_rate"] = per_step[stat][h] / live[h]
+        for b, label in enumerate(ages):  # per trajectory age: thresholds were calibrated on real windows
+            seen = per_age["candidates"][b]
+            metrics[f"synth/age{label}_candidates"] = seen.astype(jnp.float32)
+            for stat, rate in (("accepted", "acceptance"), ("pass_manifold", "manifold_pass"),
+                               ("pass_sensitivity", "sensitivity_pass"), ("pass_mc", "mc_dropout_pass"),
+                               ("truncated", "truncation")):
+                metrics[f"synth/age{label}_{rate}_rate"] = per_age[stat][b] / jnp.maximum(seen, 1)
         return state, metrics
 
     warmup_epochs = p.warmup_updates // config.updates_per_epoch if p.hybrid_sampling else 0
@@ -328,7 +361,7 @@ def calibrate_thresholds(p: MoReBRACParams, wm_spec, wm, traj, seed: int,
 
 
 def member_sweep(config: MoReBRACConfig, env: EnvSpec, normalizer: StateNormalizer,
-                 thresholds: list[Thresholds]) -> Sweep:
+                 thresholds: list[Thresholds], dynamics: DynamicsSpec | None = None) -> Sweep:
     """The sweep of `config.sweep`, each setting's vetting thresholds (calibrated for it, `thresholds[s]`) and
     swept numbers per-member arrays that its members' programs read as traced scalars."""
     grid = settings(config)
@@ -336,7 +369,8 @@ def member_sweep(config: MoReBRACConfig, env: EnvSpec, normalizer: StateNormaliz
     values = {"fields": member_arrays(config, grid), "thresholds": Thresholds(*per_member.T)}
 
     def build(v):
-        return make_morebrac(with_values(config, v["fields"]), env, Thresholds(*v["thresholds"]), normalizer)
+        return make_morebrac(with_values(config, v["fields"]), env, Thresholds(*v["thresholds"]), normalizer,
+                             dynamics=dynamics)
 
     return Sweep(grid, values, build)
 
@@ -356,7 +390,7 @@ def run(config: TrainConfig, wm_cfg: WorldModelConfig, p: MoReBRACParams, make_a
     cache = {}
     thresholds, summary = calibrate_thresholds(p, wm_spec, wm, traj, config.seed, cache)
     algorithm = make_morebrac(config, dataset.spec, thresholds, normalizer, ac=make_ac(dataset.spec.action_dim), p=p,
-                              name=name)
+                              name=name, dynamics=wm_spec.dynamics)
     data = MoReBRACData(offline, traj, Simulator(wm_spec, dataset.spec, wm))
     extra = {"world_model": {"folder": str(folder), "r2_state": report["r2_state"],
                              "r2_reward": report["r2_reward"]}, "thresholds": summary}
@@ -367,7 +401,7 @@ def run(config: TrainConfig, wm_cfg: WorldModelConfig, p: MoReBRACParams, make_a
             print(f"setting {setting_folder(i, setting)}: ", end="")
             per_setting.append(calibrate_thresholds(with_values(config, setting).morebrac, wm_spec, wm, traj,
                                                     config.seed, cache))
-        sweep = member_sweep(config, dataset.spec, normalizer, [t for t, _ in per_setting])
+        sweep = member_sweep(config, dataset.spec, normalizer, [t for t, _ in per_setting], wm_spec.dynamics)
         sweep = sweep._replace(extras=[{"thresholds": s} for _, s in per_setting])
     return train(config, algorithm, dataset, normalizer, data, extra_outputs=extra, sweep=sweep)
 

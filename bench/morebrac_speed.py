@@ -6,7 +6,9 @@
 
 The world model comes from the config's `world_model` section (trained first if it is not cached). Both
 algorithms run `--epochs` timed jitted epochs after one warm-up epoch that compiles, with the same seeds,
-updates per epoch and batch size, evaluation excluded; MoReBRAC's epochs are hybrid ones (synthesis included).
+updates per epoch and batch size, evaluation excluded; MoReBRAC's epochs are hybrid ones (synthesis included),
+once for each rollout start in `--starts` (reset trajectories carried across rounds, or branches from real
+windows) at the same rollouts x steps per round.
 Synthesis alone is then timed for each `--rollouts` count and each sensitivity scope in `--scopes` (the whole
 window perturbed, the default, or only the current (s, a)): candidates are the live (s, a) pairs that were vetted,
 so rollouts cut short by termination or truncation count only their live steps.
@@ -70,6 +72,8 @@ def main() -> None:
     parser.add_argument("--epochs", type=int, default=5)
     parser.add_argument("--rollouts", type=int, nargs="+", default=[10_000, 50_000])
     parser.add_argument("--scopes", nargs="+", default=["window", "last"], choices=["window", "last"])
+    parser.add_argument("--starts", nargs="+", default=["reset", "window"], choices=["reset", "window"],
+                        help="the rollout starts whose hybrid epochs are timed")
     parser.add_argument("--cost", action="store_true", help="print XLA's FLOP counts instead of timing")
     args, rest = parser.parse_known_args()
     config = load_config(morebrac.MoReBRACConfig, ("rebrac", "morebrac", "world_model"), rest, starts_run=False)
@@ -89,14 +93,19 @@ def main() -> None:
     base = rebrac.make_algorithm(rebrac.ReBRACConfig(**{k: getattr(config, k) for k in (
         "seed", "num_seeds", "updates_per_epoch", "scan_unroll")}, rebrac=config.rebrac), spec.obs_dim,
         spec.action_dim)
-    mb = morebrac.make_morebrac(config, spec, thresholds, normalizer)
     sim = Simulator(wm_spec, spec, wm)
-    t_rebrac = time_epochs(base.init, base.epoch, seed_keys(config), offline, args.epochs)
-    t_morebrac = time_epochs(mb.init, mb.epoch, seed_keys(config), morebrac.MoReBRACData(offline, traj, sim),
-                            args.epochs)
+    data = morebrac.MoReBRACData(offline, traj, sim)
+    times = {"ReBRAC": time_epochs(base.init, base.epoch, seed_keys(config), offline, args.epochs)}
+    for start in args.starts:  # the same B x H candidates per round, from episode starts or from real windows
+        p = dataclasses.replace(config.morebrac, rollout_start=start)
+        mb = morebrac.make_morebrac(config, spec, thresholds, normalizer, p=p, dynamics=wm_spec.dynamics)
+        times[f"MoReBRAC ({start} starts)"] = time_epochs(mb.init, mb.epoch, seed_keys(config), data, args.epochs)
     print("| algorithm | seconds per epoch | updates/s (each seed) | vs ReBRAC |\n|---|---|---|---|")
-    for name, t in (("ReBRAC", t_rebrac), ("MoReBRAC", t_morebrac)):
-        print(f"| {name} | {t:.3f} | {config.updates_per_epoch / t:,.0f} | {t / t_rebrac:.2f}x |")
+    for name, t in times.items():
+        print(f"| {name} | {t:.3f} | {config.updates_per_epoch / t:,.0f} | {t / times['ReBRAC']:.2f}x |")
+    if len(args.starts) == 2:
+        print(f"reset starts against window starts, per hybrid epoch: "
+              f"{times['MoReBRAC (reset starts)'] / times['MoReBRAC (window starts)']:.3f}x")
 
     p = config.morebrac
     ac = rebrac.ActorCritic.create(config.rebrac, spec.action_dim)
@@ -107,10 +116,11 @@ def main() -> None:
     for scope in args.scopes:
         switches = dataclasses.replace(morebrac.vetting_switches(p), sensitivity_scope=scope)
         for b in args.rollouts:
-            settings = dataclasses.replace(morebrac.rollout_settings(p, thresholds), num_rollouts=b, switches=switches)
+            settings = dataclasses.replace(morebrac.rollout_settings(p, thresholds, spec), num_rollouts=b,
+                                           switches=switches, start="window")
             # the world model, data and actor as arguments, as in training (closed over, they would be constants)
             rollout = jax.jit(lambda sim, traj, params, key, settings=settings: synthesize(
-                sim, traj, policy, params, key, settings).stats)
+                sim, traj, policy, params, key, settings)[0].stats)
             jax.block_until_ready(rollout(sim, traj, params, jax.random.PRNGKey(0)))
             tic = time.perf_counter()
             rounds = 5

@@ -83,10 +83,12 @@ def main() -> None:
             layers, mean, std = actor_layers(params), norm.mean, norm.std
         layers = [(jnp.asarray(kernel), jnp.asarray(bias)) for kernel, bias in layers]
         policy = PolicyView(mlp_act, jnp.asarray(mean), jnp.asarray(std))
-        settings = RolloutSettings(args.rollouts, p.rollout_length, p.exploration_noise, thresholds, switches)
+        # one round of H-step branches from the file's own windows: what the thresholds calibrated on it pass
+        settings = RolloutSettings(args.rollouts, p.rollout_length, p.exploration_noise, thresholds, switches,
+                                   start="window")
         # arrays as arguments: closed over, jit would embed them as constants
         rollout = jax.jit(lambda sim, traj, layers, key, policy=policy, settings=settings: synthesize(
-            sim, traj, policy, layers, key, settings).stats)
+            sim, traj, policy, layers, key, settings)[0].stats)
         stats = rollout(Simulator(wm_spec, env, wm), traj, layers, jax.random.PRNGKey(config.seed))
         stats = {k: float(v) for k, v in jax.device_get(stats).items()}
         n = max(stats["candidates"], 1.0)

@@ -14,6 +14,7 @@ class EnvSpec:
     action_dim: int
     random_score: float  # D4RL reference returns for the normalised score
     expert_score: float
+    max_episode_steps: int = 1000  # Gymnasium's time limit (TimeLimit) on these tasks
 
 
 ENV_SPECS = {

@@ -24,7 +24,16 @@ from offrl.envs import env_spec
 from offrl.replay import RingBuffer
 from tests.reference import TINY_WORLD_MODEL, windows_at
 from world_model.dynamics import zero_hidden
-from world_model.rollouts import PolicyView, RolloutSettings, Simulator, VettingSwitches, sensitivity, synthesize
+from world_model.rollouts import (
+    PolicyView,
+    Rollouts,
+    RolloutSettings,
+    Simulator,
+    VettingSwitches,
+    age_labels,
+    sensitivity,
+    synthesize,
+)
 from world_model.sequences import load_trajectories, make_trajectories
 from world_model.train import WorldModelConfig, world_model_for
 from world_model.vetting import Thresholds
@@ -42,7 +51,7 @@ def marked(n, value, obs_dim=11, act_dim=3):
 def buffers_with(n_syn, n_sal, capacity=64):
     syn = RingBuffer.empty(capacity, 11, 3).add(marked(n_syn, 1.0), jnp.ones(n_syn, bool))
     sal = RingBuffer.empty(capacity, 11, 3).add(marked(n_sal, 2.0), jnp.ones(n_sal, bool))
-    return MoReBRACState(None, syn, sal)
+    return MoReBRACState(None, syn, sal, None)
 
 
 def test_hybrid_batches_have_exact_counts():
@@ -56,7 +65,8 @@ def test_hybrid_batches_have_exact_counts():
 
 
 def test_empty_buffers_fall_back_to_offline_rows():
-    state = jax.jit(lambda: MoReBRACState(None, RingBuffer.empty(8, 11, 3), RingBuffer.empty(8, 11, 3)))()
+    state = jax.jit(lambda: MoReBRACState(None, RingBuffer.empty(8, 11, 3), RingBuffer.empty(8, 11, 3),
+                                           None))()
     rewards = jax.jit(lambda *a: hybrid_batches(*a, MoReBRACParams(), 1, 256))(jax.random.PRNGKey(0),
                                                                                 marked(100, 0.0), state).rewards
     assert float(jnp.abs(rewards).max()) == 0.0
@@ -104,13 +114,46 @@ _SYNTHESIS = {}
 
 
 def run_synthesis(world, switches, thresholds, key=0):
-    """Synthesis with these switches, compiled once per switch setting (thresholds are traced arguments)."""
+    """One round of window starts with these switches, compiled once per switch setting (thresholds are traced
+    arguments)."""
     _, wm, spec, traj, policy, params = world
     if switches not in _SYNTHESIS:
+        settings = lambda th: RolloutSettings(64, 3, 0.1, th, switches, start="window")
         _SYNTHESIS[switches] = jax.jit(lambda k, th: synthesize(Simulator(spec, env_spec("hopper"), wm), traj, policy,
-                                                                 params, k, RolloutSettings(64, 3, 0.1, th, switches)))
+                                                                 params, k, settings(th))[0])
     thresholds = Thresholds(*(jnp.float32(x) for x in thresholds))
     return jax.device_get(_SYNTHESIS[switches](jax.random.PRNGKey(key), thresholds))
+
+
+OPEN = Thresholds(np.inf, np.inf, np.inf, np.inf, np.inf)
+NO_CHECKS = VettingSwitches(vae=False, sensitivity=False, mc_dropout=False, reward_penalty=False)
+
+
+_RESET_ROUNDS = {}
+
+
+ALL_CHECKS = VettingSwitches()
+
+
+def reset_rounds(world, model, thresholds, horizons, *, switches=ALL_CHECKS, num_rollouts=32, time_limit=1000,
+                 noise=0.1, rollouts=None, key=0):
+    """Rounds of reset-start synthesis of `horizons[i]` steps each in `model`, the live rollouts carried from one to
+    the next (from `rollouts`, or all fresh); returns [(batch, rollouts after the round)]. One compile per setting:
+    the model, thresholds and rollouts are arguments."""
+    _, _, spec, traj, policy, params = world
+    rollouts = Rollouts.fresh(spec.dynamics, num_rollouts) if rollouts is None else rollouts
+    thresholds = Thresholds(*(jnp.float32(x) for x in thresholds))
+    out = []
+    for i, h in enumerate(horizons):
+        setting = (switches, num_rollouts, h, noise, time_limit)
+        if setting not in _RESET_ROUNDS:
+            def round_(model, k, th, r, h=h):
+                settings = RolloutSettings(num_rollouts, h, noise, th, switches, "reset", time_limit)
+                return synthesize(Simulator(spec, env_spec("hopper"), model), traj, policy, params, k, settings, r)
+            _RESET_ROUNDS[setting] = jax.jit(round_)
+        batch, rollouts = _RESET_ROUNDS[setting](model, jax.random.PRNGKey(100 * key + i), thresholds, rollouts)
+        out.append(jax.device_get((batch, rollouts)))
+    return out
 
 
 def test_synthesis_shapes_and_open_thresholds_accept_all_live_candidates(world):
@@ -233,6 +276,102 @@ def test_sensitivity_scopes_differ_only_in_what_they_perturb(world):
     assert 0.5 < np.median(w) / np.median(last) < 2.0
 
 
+def policy_space(world, states_wm):
+    """World-model-normalised states as the policy (and so the transitions) sees them."""
+    _, wm, _, _, policy, _ = world
+    return (np.asarray(wm.denormalize(states_wm)) - np.asarray(policy.mean)) / np.asarray(policy.std)
+
+
+def matching_first_rows(world, observations):
+    """For each transition's observation, the episode-start row of the world's trajectories it equals, or -1."""
+    traj = world[3]
+    first = np.asarray(traj.first_rows)
+    starts = policy_space(world, np.asarray(traj.states)[first])
+    dist = np.abs(observations[:, None, :] - starts[None]).max(-1)
+    return np.where(dist.min(1) < 1e-4, first[dist.argmin(1)], -1)
+
+
+def test_reset_rollouts_start_at_episode_starts_persist_across_rounds_and_stop_at_the_time_limit(world):
+    """An identity-like model with open thresholds never truncates or terminates, so trajectories last exactly the
+    time limit: 7 steps over rounds of 3 end in the third round's first step and reset there."""
+    b, limit = 32, 7
+    rounds = reset_rounds(world, identity_model(world[1]), OPEN, [3, 3, 3], num_rollouts=b, time_limit=limit)
+    ages = [r.age.tolist() for _, r in rounds]
+    assert ages == [[3] * b, [6] * b, [2] * b]
+    assert [int(s.stats["finished"]) for s, _ in rounds] == [0, 0, b]
+    assert int(rounds[2][0].stats["finished_length"]) == limit * b and int(rounds[2][0].stats["finished_terminal"]) == 0
+    for batch, _ in rounds:
+        assert int(batch.stats["candidates"]) == int(batch.stats["accepted"]) == 3 * b  # no rollout idles
+    obs = lambda i: rounds[i][0].transitions.observations.reshape(3, b, -1)
+    next_obs = lambda i: rounds[i][0].transitions.next_observations.reshape(3, b, -1)
+    # Round 2 goes on where round 1 stopped; round 3's second step is a fresh reset.
+    np.testing.assert_array_equal(obs(1)[0], next_obs(0)[-1])
+    assert (matching_first_rows(world, obs(0)[0]) >= 0).all() and (matching_first_rows(world, obs(2)[1]) >= 0).all()
+    assert (rounds[2][0].transitions.dones == 0).all()  # the time limit is not a terminal state
+
+
+def test_a_reset_window_is_padded_as_stage_one_pads_an_episode_start(world):
+    """After one step from a reset the window is that of an episode's second row in stage 1: padding before the
+    episode's first state (its state repeated, zero actions, flag 1), then the real positions."""
+    from world_model.sequences import window_indices
+
+    _, wm, spec, traj, _, _ = world
+    (batch, r), = reset_rounds(world, identity_model(wm), OPEN, [1], num_rollouts=16)
+    first = matching_first_rows(world, batch.transitions.observations)
+    assert (first >= 0).all()
+    _, stage1_pad = window_indices(jnp.asarray(first + 1), traj.episode_start, spec.dynamics.history)
+    np.testing.assert_array_equal(r.pad, np.asarray(stage1_pad))
+    padded = r.pad > 0
+    assert padded.any() and (r.actions[padded] == 0).all()
+    rollout_of_position = np.nonzero(padded)[0]
+    np.testing.assert_allclose(r.states[padded], np.asarray(traj.states)[first[rollout_of_position]], atol=1e-6)
+
+
+def test_reset_rollouts_reset_when_truncated_or_terminal(world):
+    b = 16
+    (cut, r), = reset_rounds(world, world[1], Thresholds(np.inf, -np.inf, np.inf, np.inf, np.inf), [4],
+                             num_rollouts=b)
+    s = {k: int(v) for k, v in cut.stats.items() if np.ndim(v) == 0}
+    # Every step's candidate passes E_max, ends its trajectory with no transition, and a reset replaces it.
+    assert s["candidates"] == s["truncated"] == s["finished"] == 4 * b and s["accepted"] == s["finished_length"] == 0
+    assert r.ended.all() and (r.age == 0).all()
+    falling = identity_model(world[1])
+    falling = falling._replace(stats=falling.stats._replace(delta_mean=jnp.zeros_like(falling.stats.delta_mean)
+                                                            .at[0].set(-50.0)))  # the height drops: unhealthy
+    (fall, r), = reset_rounds(world, falling, OPEN, [4], num_rollouts=b)
+    s = {k: int(v) for k, v in fall.stats.items() if np.ndim(v) == 0}
+    assert s["accepted"] == s["finished"] == s["finished_terminal"] == s["finished_length"] == 4 * b
+    assert (fall.transitions.dones == 1).all() and r.ended.all()
+    assert (matching_first_rows(world, fall.transitions.observations) >= 0).all()  # each step starts from a reset
+
+
+def test_reset_rollouts_carry_window_and_gru_state_across_rounds(world):
+    """Two rounds of 3 steps give the transitions one round of 6 gives, for every rollout that does not end: the
+    window and the GRU state are carried over whole (no noise, no checks, so nothing else draws keys)."""
+    b = 64
+    (_, start), = reset_rounds(world, world[1], OPEN, [1], switches=NO_CHECKS, num_rollouts=b, noise=0.0)
+    assert np.abs(start.hidden).max() > 0
+    (one, _), = reset_rounds(world, world[1], OPEN, [6], switches=NO_CHECKS, num_rollouts=b, noise=0.0,
+                             rollouts=start, key=1)
+    two = reset_rounds(world, world[1], OPEN, [3, 3], switches=NO_CHECKS, num_rollouts=b, noise=0.0, rollouts=start,
+                       key=2)
+    field = lambda batch, name, h: getattr(batch.transitions, name).reshape(h, b, -1)
+    whole = ~start.ended & (field(one, "dones", 6)[..., 0] == 0).all(0)
+    assert whole.sum() >= b // 4
+    for name in ("observations", "actions", "rewards", "next_observations"):
+        joined = np.concatenate([field(two[0][0], name, 3), field(two[1][0], name, 3)])
+        np.testing.assert_allclose(joined[:, whole], field(one, name, 6)[:, whole], rtol=1e-5, atol=1e-5)
+
+
+def test_age_buckets_label_every_age_below_the_limit():
+    from world_model.rollouts import age_buckets
+
+    assert age_labels(5) == ["0", "1", "2", "3", "4"]
+    assert age_labels(1000)[-3:] == ["100-199", "200-499", "500-999"]
+    onehot = np.asarray(age_buckets(jnp.array([0, 4, 5, 9, 10, 999]), 1000))
+    assert onehot.argmax(1).tolist() == [0, 4, 5, 5, 6, 11] and (onehot.sum(1) == 1).all()
+
+
 TINY_RUN = ["--num_epochs", "4", "--updates_per_epoch", "8", "--eval_every", "2", "--eval_episodes", "1",
             "--num_seeds", "2", "--wandb_mode", "disabled", "--rebrac.hidden_dim", "16", "--rebrac.batch_size", "32",
             "--rebrac.num_layers", "1",  # one hidden layer: a smaller program to compile; the run needs no depth
@@ -258,8 +397,13 @@ def test_morebrac_end_to_end(world, hopper_random_file, tmp_path):
     assert "synth/acceptance_rate" not in epochs[0]  # epoch 1 is the warm-up: offline only
     for r in epochs[1:]:
         assert len(r["synth/acceptance_rate"]) == 2
-        # Two synthesis rounds per epoch, 16 rollouts of at most 5 steps each, all alive at their first step.
-        assert 2 * 16 <= r["synth/candidates"][0] <= 2 * 16 * 5
+        # Two synthesis rounds per epoch advance the 16 live rollouts (reset starts) 5 steps each: none idles.
+        assert r["synth/candidates"] == [2 * 16 * 5] * 2
+        assert sum(r[f"synth/age{label}_candidates"][0] for label in age_labels(1000)) == 2 * 16 * 5
+    # Rollouts persist across rounds and epochs: by the last epoch some have lived past one round's 5 steps.
+    assert epochs[-1]["synth/live_mean_age"][0] > 0
+    assert sum(epochs[-1][f"synth/age{label}_candidates"][0] for label in age_labels(1000)[5:]) > 0
+    assert {"synth/mean_trajectory_length", "synth/mean_model_score", "synth/finished_trajectories"} <= set(epochs[-1])
     assert epochs[-1]["synth/synthetic_fill"][0] > 0
     extra = json.loads((folder / "extra.json").read_text())
     assert set(extra["thresholds"]) == {"E_t", "E_max", "S_t", "D_t", "l_p"} and extra["world_model"]["r2_state"]

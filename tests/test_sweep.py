@@ -205,7 +205,7 @@ def test_every_sweepable_field_of_morebrac_traces(morebrac_data, monkeypatch):
     monkeypatch.setattr(morebrac, "make_morebrac", lambda c, env, thresholds, *a, **k: seen.append(
         (c, thresholds)) or make(c, env, thresholds, *a, **k))
     sweep = morebrac.member_sweep(config, env_spec("hopper"), StateNormalizer.identity(11),
-                                  [Thresholds(1.0, 2.0, 1.0, 1.0, 0.5)])
+                                  [Thresholds(1.0, 2.0, 1.0, 1.0, 0.5)], morebrac_data.simulator.spec.dynamics)
     np.testing.assert_array_equal(sweep.values["thresholds"].E_max, np.float32([2, 2]))  # the setting's, per member
     member_shapes(sweep, morebrac_data, [lambda a: a.epoch, lambda a: a.warmup_epoch])
     # the numbers reach the program as tracers; the threshold strings as their calibrated, traced numbers

@@ -1,12 +1,25 @@
 """Stage 2: synthetic rollouts of the current policy in the frozen world model, vetted step by step.
 
-`synthesize` starts B rollouts from real dataset windows and steps them H times in a `Simulator` (the frozen world
-model and the environment it stands for), as its `RolloutSettings` say. At every step the policy acts
-(with Gaussian exploration noise, clipped), the model predicts, and the candidate transition is vetted
-(`world_model.vetting`). A rollout stops for good when the VAE score passes E_max (truncation), when the
-predicted state is terminal by the environment's own rule (hopper, walker2d), or when a prediction is not finite.
-Everything is one jitted, fixed-shape computation: a [B * H] batch of transitions with a validity mask and
-per-filter counts; no host round trips.
+`synthesize` runs one synthesis round: B rollouts advance H steps in a `Simulator` (the frozen world model and the
+environment it stands for), as its `RolloutSettings` say. At every step the policy acts (with Gaussian exploration
+noise, clipped), the model predicts, and the candidate transition is vetted (`world_model.vetting`). A rollout
+ends when the VAE score passes E_max (truncation: that step is dropped), when the predicted state is terminal by
+the environment's own rule (hopper, walker2d; kept with done = 1), when a prediction is not finite, or at the
+environment's time limit.
+
+Where rollouts start (`RolloutSettings.start`):
+
+    reset   the paper's algorithm box: trajectories from reset states, a real episode's first state padded as
+            stage 1 pads an episode's start, run until one of the ends above. The B live rollouts (`Rollouts`:
+            windows, GRU states, ages, returns) are carried from round to round like a vector of environments
+            with auto-reset: an ended rollout is replaced by a fresh reset at its next step. A round still vets
+            B x H candidates, while trajectories grow as long as the model allows.
+    window  MBPO-style branches: every round starts B rollouts from uniformly drawn real windows and runs them
+            at most H steps; one that ends idles for the rest of the round.
+
+Everything is one jitted, fixed-shape computation: a [B * H] batch of transitions with a validity mask, per-filter
+counts (also per trajectory age, `age_labels`) and the length and model return of trajectories that ended; no
+host round trips.
 
 States cross two normalisations: the world model's (over all its training datasets) inside the model, the
 policy's (its own dataset's) for actions and for the transitions handed to the agent.
@@ -14,6 +27,7 @@ policy's (its own dataset's) for actions and for the transitions handed to the a
 
 from __future__ import annotations
 
+import itertools
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import NamedTuple
@@ -24,7 +38,7 @@ import jax.numpy as jnp
 
 from offrl.datasets import Transitions
 from offrl.envs import EnvSpec, terminated
-from world_model.dynamics import decode, shift_window, zero_hidden
+from world_model.dynamics import DynamicsSpec, decode, shift_window, zero_hidden
 from world_model.model import WorldModel, WorldModelSpec, score
 from world_model.sequences import Trajectories, gather_windows
 from world_model.vetting import (
@@ -68,10 +82,16 @@ class RolloutSettings:
     thresholds are numbers; built inside a jitted function, its thresholds may be traced arrays."""
 
     num_rollouts: int  # B
-    horizon: int  # H: steps per rollout
+    horizon: int  # H: steps each rollout advances per round
     noise: float  # std of the Gaussian noise on the policy's actions (then clipped to [-1, 1])
     thresholds: Thresholds
     switches: VettingSwitches = VettingSwitches()
+    start: str = "reset"  # "reset": live trajectories from episode starts, carried across rounds; "window": branch
+    time_limit: int = 1000  # a reset trajectory's most steps (the environment's own limit)
+
+    def __post_init__(self):
+        if self.start not in ROLLOUT_STARTS:
+            raise ValueError(f"rollout start must be one of {ROLLOUT_STARTS}, got {self.start!r}")
 
 
 @flax.struct.dataclass
@@ -152,30 +172,100 @@ def sensitivity(spec: WorldModelSpec, wm: WorldModel, states, actions, pad, hidd
     return spread(samples)[0]
 
 
+class Rollouts(NamedTuple):
+    """The live rollouts that reset-start synthesis carries from one round to the next (per seed, [B, ...]), like
+    a vector of environments with auto-reset: each holds its history window (world-model-normalised states, the
+    actions, the padding flags; the last action is the one it takes next), its GRU state, its age (steps taken
+    since its reset) and its model return so far. `ended` marks a rollout to be replaced by a fresh reset before
+    it steps again; a fresh state has every rollout ended, so the first round resets them all."""
+
+    states: jax.Array  # [B, n, obs_dim]
+    actions: jax.Array  # [B, n, action_dim]
+    pad: jax.Array  # [B, n]
+    hidden: jax.Array  # [B, gru_hidden]
+    age: jax.Array  # [B] int32
+    model_return: jax.Array  # [B]: the raw predicted rewards of its steps so far
+    ended: jax.Array  # [B] bool
+
+    @classmethod
+    def fresh(cls, d: DynamicsSpec, count: int) -> Rollouts:
+        """`count` rollouts of the simulator `d`, all ended; window starts keep none (count 0): they begin anew
+        every round."""
+        z = lambda *shape: jnp.zeros((count, *shape), jnp.float32)
+        return cls(z(d.history, d.obs_dim), z(d.history, d.action_dim), z(d.history), z(d.gru_hidden),
+                   jnp.zeros(count, jnp.int32), z(), jnp.ones(count, bool))
+
+
+ROLLOUT_STARTS = ("reset", "window")
+# Lower edges of the trajectory-age buckets that metrics count per (ages 0..4 one by one, then wider): vetting
+# thresholds are calibrated on real windows, so where a long trajectory's candidates start to fail is the question.
+AGE_EDGES = (0, 1, 2, 3, 4, 5, 10, 20, 50, 100, 200, 500)
+
+
+def age_labels(limit: int) -> list[str]:
+    """Names of the age buckets below `limit`: "0" .. "4", "5-9", .., "500-999"."""
+    edges = [e for e in AGE_EDGES if e < limit] + [limit]
+    return [str(lo) if hi - lo == 1 else f"{lo}-{hi - 1}" for lo, hi in itertools.pairwise(edges)]
+
+
+def age_buckets(age: jax.Array, limit: int) -> jax.Array:
+    """One-hot [B, buckets] of each age's bucket (`age_labels(limit)`)."""
+    edges = jnp.asarray([e for e in AGE_EDGES if e < limit])
+    index = jnp.searchsorted(edges, age, side="right") - 1
+    return jax.nn.one_hot(index, len(edges), dtype=jnp.int32)
+
+
 def synthesize(sim: Simulator, traj: Trajectories, policy: PolicyView, policy_params, key: jax.Array,
-               settings: RolloutSettings) -> SyntheticBatch:
-    """B = settings.num_rollouts rollouts of settings.horizon steps from uniformly drawn real windows of `traj`."""
+               settings: RolloutSettings, rollouts: Rollouts | None = None) -> tuple[SyntheticBatch, Rollouts]:
+    """One synthesis round: B = settings.num_rollouts rollouts advance settings.horizon steps.
+
+    start "reset" (the paper's algorithm box): `rollouts` are the live rollouts of earlier rounds; each goes on
+    from where it stopped, and one that has ended (truncated at E_max, terminal, a non-finite prediction, or the
+    environment's time limit) is replaced at once by a rollout from a reset, a real episode's first state of
+    `traj`, its window padded as stage 1 pads an episode's start. Returns the rollouts as they stand after the
+    round. start "window": every rollout starts anew from a uniformly drawn real window and runs at most H
+    steps; one that ends stays ended for the rest of the round (`rollouts` is not read and returned as given)."""
     spec, wm, env = sim.spec, sim.world_model, sim.env
     num_rollouts, horizon, noise = settings.num_rollouts, settings.horizon, settings.noise
     thresholds, switches = settings.thresholds, settings.switches
-    k_start, k_roll = jax.random.split(key)
+    from_resets = settings.start == "reset"
+    limit = settings.time_limit if from_resets else horizon
     n = spec.dynamics.history
-    t = jax.random.randint(k_start, (num_rollouts,), 0, traj.rewards.shape[0])
-    states, actions, pad = gather_windows(traj, t, n)
 
     def act(state_wm, key):
         raw = wm.denormalize(state_wm)
         a = policy.act(policy_params, (raw - policy.mean) / policy.std)
         return jnp.clip(a + noise * jax.random.normal(key, a.shape), -1.0, 1.0)
 
-    k_first, k_roll = jax.random.split(k_roll)
-    actions = actions.at[:, -1].set(act(states[:, -1], k_first))
-    carry0 = (states, actions, pad, zero_hidden(spec.dynamics, (num_rollouts,)), jnp.ones(num_rollouts, bool))
+    def restart(r: Rollouts, key) -> Rollouts:
+        """Ended rollouts replaced by fresh ones (from episode starts or from any row), the others as they were."""
+        k_row, k_act = jax.random.split(key)
+        if from_resets:
+            t = traj.first_rows[jax.random.randint(k_row, (num_rollouts,), 0, traj.first_rows.shape[0])]
+        else:
+            t = jax.random.randint(k_row, (num_rollouts,), 0, traj.rewards.shape[0])
+        states, actions, pad = gather_windows(traj, t, n)
+        actions = actions.at[:, -1].set(act(states[:, -1], k_act))
+        new = Rollouts(states, actions, pad, zero_hidden(spec.dynamics, (num_rollouts,)),
+                       jnp.zeros(num_rollouts, jnp.int32), jnp.zeros(num_rollouts), jnp.zeros(num_rollouts, bool))
+        pick = lambda a, b: jnp.where(r.ended.reshape(-1, *(1,) * (a.ndim - 1)), a, b)
+        return jax.tree.map(pick, new, r)
 
-    def step(carry, key):
-        states, actions, pad, hidden, alive = carry
-        k_vet, k_act = jax.random.split(key)
-        c = candidate_statistics(spec, wm, states, actions, pad, hidden, k_vet, switches)
+    k_first, k_roll = jax.random.split(key)
+    if from_resets:
+        if rollouts is None or rollouts.age.shape[0] != num_rollouts:
+            raise ValueError(f"reset starts need the {num_rollouts} live rollouts of the last round (Rollouts.fresh "
+                             f"before the first)")
+        carry0 = rollouts
+    else:
+        carry0 = restart(Rollouts.fresh(spec.dynamics, num_rollouts), k_first)
+
+    def step(r: Rollouts, key):
+        k_reset, k_vet, k_act = jax.random.split(key, 3)
+        if from_resets:
+            r = restart(r, k_reset)
+        alive = ~r.ended
+        c = candidate_statistics(spec, wm, r.states, r.actions, r.pad, r.hidden, k_vet, switches)
         next_state, reward = c["next_state"], c["reward"]
         finite = jnp.all(jnp.isfinite(next_state), -1) & jnp.isfinite(reward)
         ok = {"manifold": jnp.ones_like(alive), "sensitivity": jnp.ones_like(alive), "mc": jnp.ones_like(alive)}
@@ -193,25 +283,35 @@ def synthesize(sim: Simulator, traj: Trajectories, policy: PolicyView, policy_pa
         if switches.mc_dropout:
             ok["mc"] = c["mc_std"] <= thresholds.D_t
         accepted = alive & ~truncate & ok["manifold"] & ok["sensitivity"] & ok["mc"]
-        next_raw = wm.denormalize(next_state)
-        done = terminated(env, next_raw)
+        done = terminated(env, wm.denormalize(next_state))
         next_action = act(next_state, k_act)
         to_policy = lambda s: (wm.denormalize(s) - policy.mean) / policy.std
-        transition = Transitions(to_policy(states[:, -1]), actions[:, -1], penalised,
+        transition = Transitions(to_policy(r.states[:, -1]), r.actions[:, -1], penalised,
                                  to_policy(next_state), next_action, done.astype(jnp.float32))
+        # A truncated step is not part of the trajectory; a terminal or time-limit step is its last.
+        age = r.age + jnp.where(truncate, 0, 1)
+        model_return = r.model_return + jnp.where(truncate, 0.0, reward)
+        timeout = age >= limit
+        ends = alive & (truncate | done | timeout)
+        buckets = age_buckets(r.age, limit) * alive[:, None]
         record = {"candidates": alive, "accepted": accepted, "truncated": alive & truncate,
                   **{f"pass_{k}": alive & v for k, v in ok.items()}}
-        sums = {"penalty_sum": jnp.where(accepted, penalty, 0.0), "p_sum": jnp.where(accepted, c.get("p", 0.0), 0.0)}
-        new_alive = alive & ~truncate & ~done
-        states, actions, pad = shift_window(states, actions, pad, next_state, next_action)
-        return (states, actions, pad, c["pred"].hidden, new_alive), (transition, accepted, record, sums)
+        sums = {"penalty_sum": jnp.where(accepted, penalty, 0.0), "p_sum": jnp.where(accepted, c.get("p", 0.0), 0.0),
+                "finished": ends, "finished_terminal": ends & done & ~truncate,
+                "finished_length": jnp.where(ends, age, 0), "finished_return": jnp.where(ends, model_return, 0.0)}
+        per_age = {k: (buckets * v[:, None]).sum(0) for k, v in record.items()}
+        states, actions, pad = shift_window(r.states, r.actions, r.pad, next_state, next_action)
+        r = Rollouts(states, actions, pad, c["pred"].hidden, age, model_return, r.ended | ends)
+        return r, (transition, accepted, record, sums, per_age)
 
-    _, (transitions, accepted, record, sums) = jax.lax.scan(step, carry0, jax.random.split(k_roll, horizon))
+    final, (transitions, accepted, record, sums, per_age) = jax.lax.scan(step, carry0,
+                                                                          jax.random.split(k_roll, horizon))
     flat = lambda x: x.reshape(-1, *x.shape[2:])
     stats = {k: v.sum() for k, v in record.items()} | {k: v.sum() for k, v in sums.items()}
-    # per rollout step [H]: thresholds are calibrated at step 0 (real windows), so say where the rejections fall
-    stats |= {f"{k}_per_step": v.sum(1) for k, v in record.items()}
-    return SyntheticBatch(jax.tree.map(flat, transitions), flat(accepted), stats)
+    stats |= {f"{k}_per_age": v.sum(0) for k, v in per_age.items()}  # [buckets]: see age_labels(limit)
+    stats["live_age_sum"] = final.age.sum() if from_resets else jnp.zeros((), jnp.int32)
+    out = final if from_resets else rollouts
+    return SyntheticBatch(jax.tree.map(flat, transitions), flat(accepted), stats), out
 
 
 def calibration_statistics(spec: WorldModelSpec, wm: WorldModel, traj: Trajectories, key: jax.Array,

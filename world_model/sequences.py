@@ -34,6 +34,7 @@ class Trajectories(NamedTuple):
     episode_start: jax.Array  # [N] int32, first row of the row's episode
     episode_end: jax.Array  # [N] int32, last row of the row's episode
     has_next: jax.Array  # [N] float: 1 where next_states[t] is known
+    first_rows: jax.Array  # [episodes] int32: the first row of every episode (reset states of the data)
 
 
 def episode_bounds(terminals: np.ndarray, timeouts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -91,7 +92,8 @@ def make_trajectories(arrays: dict, mean: np.ndarray, std: np.ndarray) -> Trajec
     f32 = lambda x: jnp.asarray(x, jnp.float32)
     return Trajectories(f32((arrays["observations"] - mean) / std), f32(arrays["actions"]),
                         f32((arrays["next_observations"] - mean) / std), f32(arrays["rewards"]),
-                        f32(arrays["terminals"]), jnp.asarray(start), jnp.asarray(end), f32(arrays["has_next"]))
+                        f32(arrays["terminals"]), jnp.asarray(start), jnp.asarray(end), f32(arrays["has_next"]),
+                        jnp.asarray(np.flatnonzero(start == np.arange(len(start))).astype(np.int32)))
 
 
 def window_indices(t: jax.Array, episode_start: jax.Array, history: int) -> tuple[jax.Array, jax.Array]:
