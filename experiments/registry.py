@@ -4,7 +4,7 @@ and the planner is adding its entry here (and its script in `algorithms/`); noth
 An entry names the algorithm as its run folders record it (run.json, the config class's `algorithm`), the name
 the tables show, the script that trains it, its config class ("module:Class", imported only when asked for), the
 config sections that class reads (its own and those it reuses: MoReBRAC's config holds ReBRAC's section), and its
-ablation flags: boolean config fields, dotted, that a variant sets to false.
+ablation flags: config fields, dotted, that a variant sets to another value (a switch to false).
 """
 
 from __future__ import annotations
@@ -19,9 +19,19 @@ class UnknownAlgorithm(ValueError):
 
 @dataclass(frozen=True)
 class Ablation:
-    field: str  # a boolean field of the algorithm's config, dotted ("morebrac.use_vae"); the variant sets it false
+    field: str  # a field of the algorithm's config, dotted ("morebrac.use_vae")
     slug: str  # how a planned run is named: <algorithm>-<slug>-<dataset>
     label: str  # how the tables name the variant
+    value: bool | str = False  # what the variant sets it to (a switch: false)
+    unset: bool | str = True  # what a run whose config.yaml does not hold the field ran (written before it existed)
+
+    def is_off(self, flat_config: dict) -> bool:
+        """Whether a run's flattened config is this variant's."""
+        return flat_config.get(self.field, self.unset) == self.value
+
+    def argv(self) -> list[str]:
+        value = self.value if isinstance(self.value, str) else str(self.value).lower()
+        return [f"--{self.field}", value]
 
 
 @dataclass(frozen=True)
@@ -46,6 +56,9 @@ _MOREBRAC_ABLATIONS = (
     Ablation("morebrac.use_reward_penalty", "no_reward_penalty", "w/o reward penalty"),
     Ablation("morebrac.use_prb", "no_prb", "w/o PRB"),
     Ablation("morebrac.hybrid_sampling", "no_hybrid_sampling", "w/o hybrid sampling"),
+    # Synthesis from real windows (MBPO-style branches) instead of trajectories from reset states; runs from before
+    # the field existed rolled out from windows.
+    Ablation("morebrac.rollout_start", "window_rollouts", "window rollouts", value="window", unset="window"),
 )
 
 ALGORITHMS: tuple[Algorithm, ...] = (

@@ -109,7 +109,7 @@ def recorded_algorithm(folder: Path) -> str:
 def variant_labels(algorithm: str, variant: tuple[str, ...]) -> list[str]:
     """The registry's labels of the flags off in `variant` ("w/o VAE")."""
     labels = {a.field: a.label for a in registry.ablations(algorithm)}
-    return [labels.get(field, f"{field}=false") for field in variant]
+    return [labels.get(field, f"{field} changed") for field in variant]
 
 
 def variant_order(algorithm: str, variant: tuple[str, ...]) -> tuple:
@@ -148,10 +148,11 @@ class Run:
 
     @property
     def variant(self) -> tuple[str, ...]:
-        """The algorithm's ablation flags (dotted fields) that are off, in the registry's order; () for the full
-        algorithm. A flag the config does not hold counts as on (a folder written before the flag existed)."""
+        """The algorithm's ablation flags (dotted fields) set to their variant's value, in the registry's order; ()
+        for the full algorithm. A flag the config does not hold counts as the registry's `unset` says (what a folder
+        written before the flag existed ran)."""
         flat = flatten_config(self.config)
-        return tuple(a.field for a in registry.ablations(self.algorithm) if not flat.get(a.field, True))
+        return tuple(a.field for a in registry.ablations(self.algorithm) if a.is_off(flat))
 
     @property
     def row(self) -> tuple[str, str, str]:

@@ -50,7 +50,8 @@ class PlannedRun:
         if (self.folder / "config.yaml").exists():  # started before: continue it with its own config
             return [python, script, "--resume", str(self.folder)]
         settings = [x for key, value in self.settings.items() for x in (f"--{key}", str(value))]
-        flags = [x for field in self.flags_off for x in (f"--{field}", "false")]
+        by_field = {a.field: a for a in registry.ablations(self.algorithm)}
+        flags = [x for field in self.flags_off for x in by_field[field].argv()]
         return [python, script, "--config", self.config, *settings, "--output_dir", self.output_dir,
                 "--run_name", self.name, *flags, *self.extra]
 
@@ -70,7 +71,7 @@ class PlannedRun:
         if held != self.algorithm:
             wrong.append(f"a {held or 'unrecognised'} run (planned {self.algorithm})")
         else:
-            off = [a.field for a in registry.ablations(self.algorithm) if not flat.get(a.field, True)]
+            off = [a.field for a in registry.ablations(self.algorithm) if a.is_off(flat)]
             if off != self.flags_off:
                 wrong.append(f"flags off {off} (planned {self.flags_off})")
         return ", ".join(wrong)

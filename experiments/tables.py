@@ -194,6 +194,12 @@ def ablation_table(cells: dict[tuple, Cell], decimals: int = 1, algorithm: str |
             raise TableError(f"ablation variants of several algorithms ({', '.join(with_variants)}); choose one "
                              f"with --algorithm")
         (algorithm,) = with_variants
+    # A variant every run of the algorithm shares (runs from before a flag existed, such as window rollouts) is
+    # the table's baseline: said once in the note, not in every column.
+    common = set.intersection(*(set(v) for alg, v, _ in cells if alg == algorithm)) if with_variants else set()
+    shared = tuple(f for f in next(v for alg, v, _ in cells if alg == algorithm) if f in common) if common else ()
+    cells = {(alg, tuple(f for f in v if f not in common) if alg == algorithm else v, row): c
+             for (alg, v, row), c in cells.items()}
     ablated = {row for alg, variant, row in cells if alg == algorithm and variant}
     if not ablated:
         raise TableError(f"no {registry.display(algorithm)} runs with an ablation flag off")
@@ -229,7 +235,8 @@ def ablation_table(cells: dict[tuple, Cell], decimals: int = 1, algorithm: str |
     note = (f"{name} ablations: final D4RL normalised score after {_spread(list(cells.values()))}, mean over "
             f"seeds, and in brackets the change against full {name} on the same dataset, 100 (variant - full) / "
             f"|full|. The average row compares the means over datasets; {DASH}: no run."
-            f"{_time_limited(list(cells.values()))}")
+            f"{_time_limited(list(cells.values()))}"
+            f"{f' Every run here, full {name} too: {variant_name(algorithm, shared)}.' if shared else ''}")
     return Table(header, md, csv_header, table, note, list(cells.values()))
 
 

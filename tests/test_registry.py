@@ -27,7 +27,10 @@ def test_each_entry_matches_its_script_and_config_class(entry):
         hints = typing.get_type_hints(params)
         flat.update({f"{section}.{f.name}": (hints[f.name], f.default) for f in dataclasses.fields(params)})
     for ablation in entry.ablations:
-        assert flat[ablation.field] == (bool, True), ablation  # a switch that is on in the full algorithm
+        kind, default = flat[ablation.field]
+        assert default != ablation.value and isinstance(ablation.value, kind), ablation  # the full algorithm differs
+        if kind is bool:
+            assert default is True and ablation.value is False and ablation.unset is True, ablation
     assert len({a.slug for a in entry.ablations}) == len(entry.ablations)
 
 
