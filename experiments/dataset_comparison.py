@@ -1,20 +1,29 @@
-"""One dataset's comparison end to end on one GPU: collect, stage 1, ReBRAC / MoReBRAC / MORE, table and curves.
+"""One dataset's comparison end to end on one GPU: collect, stage 1, ReBRAC and MoReBRAC's arms, table and curves.
 
     python experiments/dataset_comparison.py --env hopper --dataset random --policy sac_hopper.npz \
-        --out runs/hopper_random --budget_minutes 24
+        --expert_policy tqc_hopper.npz --out runs/hopper_random --budget_minutes 24
     python experiments/dataset_comparison.py --status runs/hopper_random      # from a second shell, at any time
     python experiments/dataset_comparison.py --env hopper --dataset random --policy sac_hopper.npz \
-        --out /tmp/toy --preset toy                                           # the same pipeline at toy sizes (CPU)
+        --expert_policy tqc_hopper.npz --out /tmp/small --preset small        # small networks, 2 CPU cores
+    python experiments/dataset_comparison.py ... --out /tmp/toy --preset toy  # the same pipeline at toy sizes
 
 What runs, each as its own process (logs in <out>/logs/), as soon as what it needs exists:
 
-    collect_<kind>    random (random policy), medium (the SAC policy) and mixed (the same policy with N(0, 0.3^2)
-                      action noise) files of the environment, side by side on the CPUs (`offrl.collect`)
-    stage1_morebrac   MoReBRAC's world model on all three files (the paper pretrains on several datasets), with
-                      the default settings (early stopping) and `--wm_time_limit_minutes` as a guard
+    collect_<kind>    random (random policy), medium (`--policy`), expert (`--expert_policy`) and, when it is the
+                      target, mixed (`--policy` with N(0, 0.3^2) action noise) files of the environment, side by
+                      side on the CPUs (`offrl.collect`)
+    stage1_morebrac   MoReBRAC's world model on random + medium + expert (the paper pretrains on several datasets
+                      of the environment), with the default settings (early stopping) and `--wm_time_limit_minutes`
+                      as a guard
     stage1_more       MORE's LSTM-only simulator on the same files, after MoReBRAC's (one stage 1 at a time)
-    rebrac            ReBRAC on the target file, from the moment it is collected (it needs no world model)
-    morebrac, more    each after its world model
+    <arm>             each of `--algorithms` (ARMS) on the target file, ReBRAC from the moment it is collected,
+                      the model-based arms after their world model:
+
+    rebrac            ReBRAC
+    morebrac          MoReBRAC at its defaults: trajectories from reset states, truncated at E_max
+    morebrac_window   MoReBRAC with H-step branches from real windows (`--morebrac.rollout_start window`)
+    morebrac_authors  MoReBRAC with the penalty of the authors' code (K_pen 0.01, onset l_p at p's 5 % quantile)
+    more              MORE
 
 Training runs share the one GPU (XLA_PYTHON_CLIENT_PREALLOCATE=false) while their evaluations use the CPUs. Each
 gets `--time_limit_minutes` = the minutes left of `--budget_minutes` when it starts, less `--margin_minutes` for
@@ -22,10 +31,17 @@ its final evaluation and outputs: a run that hits the limit stops at the end of 
 count it reached (final_scores.json), so the table never passes it as a full-length run. Running the command again
 with the same --out skips finished jobs and resumes started runs from their checkpoints.
 
+Presets: `full` (the defaults: 1M-step files, 1M updates), `small` (200k-row files, networks 64 wide, batch 256, a
+smaller world model, 30k updates with 10k of warm-up, 2,000 rollouts per round: about 40 minutes on 2 CPU cores,
+for developing without a GPU; its numbers are small-scale ones, not the paper's setting) and `toy` (a minute, to
+check the pipeline).
+
 Outputs in <out>: data/ (the collected files), world_models/ (the cache), runs/ (the run folders), logs/,
 progress.md (rewritten every few seconds: what runs, for how long, each log's last line) and results/: the table
-builder's main table and curves and report.md (machine, commit, commands, behaviour returns, stage-1 time and R^2
-per horizon step, per-seed final scores with the updates reached, the filters' pass rates over training).
+builder's main and ablation tables, curves.png (every arm's mean and spread over seeds) and report.md (machine,
+commit, commands, behaviour returns, stage-1 time and R^2 per horizon step, per-seed final scores with the updates
+reached, and per model-based arm the filters' pass rates over training and per trajectory age, and the length and
+model return of its synthetic trajectories).
 """
 
 from __future__ import annotations
@@ -46,17 +62,41 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parent.parent
-CONFIG_OF = {"random": "random", "medium": "medium", "mixed": "medium_replay"}  # the nearest D4RL dataset's config
-KINDS = ("random", "medium", "mixed")
+# the nearest D4RL dataset's config
+CONFIG_OF = {"random": "random", "medium": "medium", "expert": "expert", "mixed": "medium_replay"}
+KINDS = ("random", "medium", "expert", "mixed")
+WORLD_MODEL_KINDS = ("random", "medium", "expert")  # the paper's mix for a world model of the environment
+# An arm: (its training script's algorithm, its overrides on the config).
+ARMS = {
+    "rebrac": ("rebrac", []),
+    "morebrac": ("morebrac", []),
+    "morebrac_window": ("morebrac", ["--morebrac.rollout_start", "window"]),
+    "morebrac_authors": ("morebrac", ["--morebrac.K_pen", "0.01", "--morebrac.l_p", "q0.05"]),
+    "more": ("more", []),
+}
+_TOY_WM = ["--world_model.history", "3", "--world_model.lstm_layers", "2", "--world_model.lstm_hidden", "16",
+           "--world_model.gru_hidden", "16", "--world_model.horizon", "2", "--world_model.batch_size", "64",
+           "--world_model.max_epochs", "2", "--world_model.steps_per_epoch", "20", "--world_model.vae_hidden", "32",
+           "--world_model.vae_steps", "50", "--world_model.val_windows", "256"]
 PRESETS = {
-    # sizes of the collected files, stage-1 and training overrides
-    "full": {"steps": {"random": 1_000_000, "medium": 1_000_000, "mixed": 300_000}, "wm": [], "train": {}},
-    "toy": {"steps": {"random": 3000, "medium": 3000, "mixed": 3000},
-            "wm": ["--world_model.history", "3", "--world_model.lstm_layers", "2", "--world_model.lstm_hidden", "16",
-                   "--world_model.gru_hidden", "16", "--world_model.horizon", "2", "--world_model.batch_size", "64",
-                   "--world_model.max_epochs", "2", "--world_model.steps_per_epoch", "20",
-                   "--world_model.vae_hidden", "32", "--world_model.vae_steps", "50", "--world_model.val_windows",
-                   "256"],
+    # sizes of the collected files, stage-1 overrides, training overrides per algorithm, epochs between evaluations
+    "full": {"steps": {"random": 1_000_000, "medium": 1_000_000, "expert": 1_000_000, "mixed": 300_000}, "wm": [],
+             "train": {}, "eval_every": 25},
+    "small": {"steps": dict.fromkeys(KINDS, 200_000),
+              "wm": ["--world_model.lstm_layers", "2", "--world_model.lstm_hidden", "64", "--world_model.gru_hidden",
+                     "128", "--world_model.batch_size", "128", "--world_model.max_epochs", "8",
+                     "--world_model.steps_per_epoch", "150", "--world_model.vae_hidden", "128",
+                     "--world_model.vae_steps", "1500", "--world_model.val_windows", "2000"],
+              "train": {"all": ["--num_epochs", "30", "--updates_per_epoch", "1000", "--eval_episodes", "10"],
+                        "rebrac": ["--rebrac.hidden_dim", "64", "--rebrac.batch_size", "256"],
+                        "morebrac": ["--rebrac.hidden_dim", "64", "--rebrac.batch_size", "256",
+                                     "--morebrac.warmup_updates", "10000", "--morebrac.rollouts", "2000",
+                                     "--morebrac.synthetic_capacity", "200000", "--morebrac.salient_capacity",
+                                     "20000", "--morebrac.calibration_windows", "2000"],
+                        "more": ["--td3_bc.hidden_dim", "64", "--td3_bc.batch_size", "256", "--more.rollouts", "2000",
+                                 "--more.synthetic_capacity", "200000", "--more.calibration_windows", "2000"]},
+              "eval_every": 5},
+    "toy": {"steps": dict.fromkeys(KINDS, 3000), "wm": _TOY_WM,
             "train": {"all": ["--num_epochs", "4", "--updates_per_epoch", "20", "--eval_episodes", "2"],
                       "rebrac": ["--rebrac.hidden_dim", "32", "--rebrac.batch_size", "64"],
                       "morebrac": ["--rebrac.hidden_dim", "32", "--rebrac.batch_size", "64",
@@ -65,7 +105,8 @@ PRESETS = {
                                    "--morebrac.salient_capacity", "256", "--morebrac.calibration_windows", "256"],
                       "more": ["--td3_bc.hidden_dim", "32", "--td3_bc.batch_size", "64", "--more.synth_every", "20",
                                "--more.rollouts", "32", "--more.synthetic_capacity", "1024",
-                               "--more.calibration_windows", "256"]}},
+                               "--more.calibration_windows", "256"]},
+            "eval_every": 2},
 }
 
 
@@ -90,14 +131,16 @@ def parse_args(argv=None):
     parser.add_argument("--env", default="hopper", choices=["hopper", "halfcheetah", "walker2d"])
     parser.add_argument("--dataset", default="random", choices=KINDS, help="the collected file the agents train on")
     parser.add_argument("--policy", help="the SAC behaviour policy (npz) for the medium and mixed files")
+    parser.add_argument("--expert_policy", help="the expert behaviour policy (npz) for the expert file")
     parser.add_argument("--out", type=Path)
     parser.add_argument("--preset", default="full", choices=sorted(PRESETS))
-    parser.add_argument("--algorithms", nargs="+", default=["rebrac", "morebrac", "more"],
-                        choices=["rebrac", "morebrac", "more"])
+    parser.add_argument("--algorithms", nargs="+", default=["rebrac", "morebrac", "morebrac_window",
+                                                            "morebrac_authors"], choices=list(ARMS),
+                        help="the arms to train (default: %(default)s)")
     parser.add_argument("--train_world_models", action="store_true",
                         help="train MoReBRAC's world model even when no model-based algorithm runs (to cache it)")
     parser.add_argument("--num_seeds", type=int, default=3)
-    parser.add_argument("--eval_every", type=int, default=25, help="epochs between evaluations (default 25)")
+    parser.add_argument("--eval_every", type=int, help="epochs between evaluations (default: the preset's)")
     parser.add_argument("--budget_minutes", type=float, default=0.0,
                         help="wall-clock for the whole experiment; 0: no time limit on the training runs")
     parser.add_argument("--margin_minutes", type=float, default=1.5,
@@ -106,10 +149,30 @@ def parse_args(argv=None):
     parser.add_argument("--workers", type=int, default=0, help="collector processes per file (0: cores / 3)")
     parser.add_argument("extra", nargs="*", help="after --: overrides for every training command")
     args = parser.parse_args(argv)
-    model_based = set(args.algorithms) != {"rebrac"} or args.train_world_models
-    if not args.status and (args.out is None or (args.policy is None and model_based)):
-        parser.error("--out and --policy are required (the medium and mixed files need the behaviour policy)")
+    if args.eval_every is None:
+        args.eval_every = PRESETS[args.preset]["eval_every"]
+    if not args.status:
+        if args.out is None:
+            parser.error("--out is required")
+        for kind in needed_kinds(args):
+            if kind in ("medium", "mixed") and not args.policy:
+                parser.error(f"--policy is required: the {kind} file is collected with the behaviour policy")
+            if kind == "expert" and not args.expert_policy:
+                parser.error("--expert_policy is required: the world model trains on an expert file too")
+        for path in (args.policy, args.expert_policy):
+            if path and path != "random" and not Path(path).is_file():
+                parser.error(f"no policy file {path}: give the path of a behaviour policy's .npz")
     return args
+
+
+def model_based(args) -> bool:
+    return any(ARMS[a][0] != "rebrac" for a in args.algorithms) or args.train_world_models
+
+
+def needed_kinds(args) -> list[str]:
+    """The files to collect: the target and, for a world model, the paper's mix."""
+    wanted = {args.dataset} | (set(WORLD_MODEL_KINDS) if model_based(args) else set())
+    return [k for k in KINDS if k in wanted]
 
 
 def last_line(path: Path) -> str:
@@ -140,7 +203,7 @@ class Experiment:
         return self.out / "data" / f"{self.args.env}_{kind}.hdf5"
 
     def wm_args(self) -> list[str]:
-        files = ",".join(str(self.data_file(k)) for k in KINDS)
+        files = ",".join(str(self.data_file(k)) for k in WORLD_MODEL_KINDS)
         return ["--world_model.datasets", "[]", "--world_model.dataset_paths", f"[{files}]",
                 "--world_model.cache_dir", str(self.out / "world_models"),
                 "--world_model.time_limit_minutes", str(self.args.wm_time_limit_minutes),
@@ -149,40 +212,37 @@ class Experiment:
     def plan(self) -> dict[str, Job]:
         a, py = self.args, sys.executable
         preset = PRESETS[a.preset]
-        model_based = bool(set(a.algorithms) - {"rebrac"}) or a.train_world_models
-        kinds = KINDS if model_based else (a.dataset,)
         workers = a.workers or max(1, (os.cpu_count() or 3) // 3)
+        policies = {"random": "random", "medium": a.policy, "expert": a.expert_policy, "mixed": a.policy}
         jobs = []
-        for seed, kind in enumerate(KINDS):
-            if kind not in kinds:
-                continue
-            policy = "random" if kind == "random" else a.policy
+        for kind in needed_kinds(a):
             noise = "0.3" if kind == "mixed" else "0.0"
-            jobs.append(Job(f"collect_{kind}", [py, "-m", "offrl.collect", "--env", a.env, "--policy", policy,
+            jobs.append(Job(f"collect_{kind}", [py, "-m", "offrl.collect", "--env", a.env, "--policy", policies[kind],
                                                 "--steps", str(preset["steps"][kind]), "--noise", noise,
-                                                "--workers", str(workers), "--seed", str(seed),
+                                                "--workers", str(workers), "--seed", str(KINDS.index(kind)),
                                                 "--out", str(self.data_file(kind))]))
         target = f"{a.env}_{a.dataset}"
         common = ["--config", str(ROOT / "configs" / f"{a.env}_{CONFIG_OF[a.dataset]}.yaml"), "--dataset", "",
                   "--dataset_path", str(self.data_file(a.dataset)), "--env", a.env]
         collected = tuple(j.name for j in jobs)
-        if model_based:
+        scripts = {ARMS[arm][0] for arm in a.algorithms}
+        if model_based(a):
             stage1 = [py, "-m", "world_model.train", *common, *self.wm_args()]
             jobs.append(Job("stage1_morebrac", stage1, collected, gpu=True))
-        if "more" in a.algorithms:
+        if "more" in scripts:
             jobs.append(Job("stage1_more", [*stage1, "--world_model.refinement", "false"],
-                            ("stage1_morebrac",) if "morebrac" in a.algorithms else collected, gpu=True))
+                            ("stage1_morebrac",) if "morebrac" in scripts else collected, gpu=True))
         needs = {"rebrac": (f"collect_{a.dataset}",), "morebrac": ("stage1_morebrac",), "more": ("stage1_more",)}
-        for algo in a.algorithms:
-            run_dir = self.out / "runs" / f"{algo}-{target}"
+        for arm in a.algorithms:
+            algo, overrides = ARMS[arm]
+            run_dir = self.out / "runs" / f"{arm}-{target}"
             command = [py, str(ROOT / "algorithms" / f"{algo}.py"), *common, "--num_seeds", str(a.num_seeds),
                        "--eval_every", str(a.eval_every), "--output_dir", str(self.out / "runs"),
                        "--run_name", run_dir.name, "--wandb_mode", "disabled", *preset["train"].get("all", []),
-                       *preset["train"].get(algo, []), *a.extra]
+                       *preset["train"].get(algo, []), *overrides, *a.extra]
             if algo != "rebrac":
                 command += self.wm_args()
-            jobs.append(Job(algo, command, needs[algo], gpu=True, run_dir=run_dir,
-                            time_limited=bool(a.budget_minutes)))
+            jobs.append(Job(arm, command, needs[algo], gpu=True, run_dir=run_dir, time_limited=bool(a.budget_minutes)))
         return {j.name: j for j in jobs}
 
     # running
@@ -286,20 +346,27 @@ class Experiment:
 
     # results
     def results(self) -> None:
+        """The table builder's main table (ReBRAC and MoReBRAC at its defaults) and ablation table (MoReBRAC and
+        its window-rollout variant); every arm's curves and numbers go into curves.png and report.md (the authors'
+        penalty is no ablation flag, so the builder would refuse it beside the default in one cell)."""
         py, results = sys.executable, self.out / "results"
-        runs = [str(j.run_dir) for j in self.jobs.values() if j.run_dir is not None and
-                (j.run_dir / "final_scores.json").exists()]
-        if runs:
-            for what in ("main", "curves"):
+        finished = {j.name: str(j.run_dir) for j in self.jobs.values() if j.run_dir is not None and
+                    (j.run_dir / "final_scores.json").exists()}
+        tables = [("main", [finished[a] for a in ("rebrac", "morebrac", "more") if a in finished]),
+                  ("ablation", [finished[a] for a in ("morebrac", "morebrac_window") if a in finished])]
+        for what, runs in tables:
+            if what == "main" and runs or len(runs) == 2:
                 with open(self.out / "logs" / "tables.log", "ab") as log:
                     subprocess.run([py, "-m", "experiments.tables", what, *runs, "--out", str(results)], stdout=log,
                                    stderr=subprocess.STDOUT, cwd=ROOT, check=False)
+        plot_arms({j.name: j.run_dir for j in self.jobs.values() if j.run_dir is not None}, results / "curves.png",
+                  f"{self.args.env} {self.args.dataset} ({self.args.preset} preset)")
         (results / "report.md").write_text(self.report())
 
     def report(self) -> str:
         a = self.args
         elapsed = (time.monotonic() - self.t0) / 60
-        lines = [f"# {a.env} {a.dataset}: ReBRAC, MoReBRAC and MORE ({a.preset} preset)", "",
+        lines = [f"# {a.env} {a.dataset}: {', '.join(a.algorithms)} ({a.preset} preset)", "",
                  f"- machine: {machine()}", f"- date: {datetime.now(timezone.utc):%Y-%m-%d %H:%M} UTC",
                  f"- commit: {commit()}", f"- command: `{shlex.join(sys.argv)}`",
                  f"- whole experiment: {elapsed:.1f} min; every command it ran is in commands.sh", "",
@@ -321,7 +388,7 @@ class Experiment:
                 lines.append(score_row(job))
         lines += ["", "## Filters over training (mean over seeds)", ""]
         for job in self.jobs.values():
-            if job.run_dir is not None and job.name != "rebrac":
+            if job.run_dir is not None and ARMS[job.name][0] != "rebrac":
                 lines += filter_rows(job)
         return "\n".join(lines) + "\n"
 
@@ -383,28 +450,76 @@ def score_row(job: Job) -> str:
             f"{score['mean']:.1f} +/- {score['std']:.1f} |")
 
 
-def filter_rows(job: Job) -> list[str]:
+def synthesis_epochs(job: Job) -> list[dict]:
     path = job.run_dir / "metrics.jsonl"
     if not path.exists():
         return []
-    epochs = [r for r in map(json.loads, path.read_text().splitlines()) if "synth/acceptance_rate" in r]
+    return [r for r in map(json.loads, path.read_text().splitlines()) if "synth/acceptance_rate" in r]
+
+
+def filter_rows(job: Job) -> list[str]:
+    """The filters' pass rates, the truncation rate and the synthetic trajectories' length and model score at five
+    points of training, then the acceptance and truncation per trajectory age over the whole run (means over seeds
+    and, for the ages, over epochs weighted by their candidates)."""
+    epochs = synthesis_epochs(job)
     if not epochs:
         return [f"{job.run_dir.name}: no synthesis epoch logged", ""]
     keys = ["acceptance_rate", "manifold_pass_rate", "sensitivity_pass_rate", "mc_dropout_pass_rate",
-            "truncation_rate", "mean_penalty_factor"]
+            "truncation_rate", "mean_penalty_factor", "mean_trajectory_length", "mean_model_score",
+            "live_mean_age"]
     picks = sorted({0, len(epochs) // 4, len(epochs) // 2, 3 * len(epochs) // 4, len(epochs) - 1})
-    lines = [f"{job.run_dir.name}:", "", "| after updates | " + " | ".join(k.removesuffix("_rate") for k in keys) +
-             " | accepted per rollout step |", "|--:|" + "--:|" * len(keys) + "---|"]
+    mean = lambda r, k: float(np.mean(r[k])) if k in r else float("nan")
+    fmt = lambda k, x: f"{x:.1%}" if k.endswith("_rate") else f"{x:.3f}" if k == "mean_penalty_factor" else f"{x:.1f}"
+    header = " | ".join(k.removesuffix("_rate") for k in keys)
+    lines = [f"{job.run_dir.name}:", "", f"| after updates | {header} |", "|--:|" + "--:|" * len(keys)]
     for i in picks:
         r = epochs[i]
-        mean = lambda k, r=r: float(np.mean(r[k])) if k in r else float("nan")
-        steps = sorted(int(k.split("_")[0].removeprefix("synth/step")) for k in r if k.endswith("_acceptance_rate")
-                       and k.startswith("synth/step"))
-        per_step = " / ".join(f"{mean(f'synth/step{h}_acceptance_rate'):.1%}" for h in steps)
-        cells = " | ".join(f"{mean('synth/' + k):.3f}" if k == "mean_penalty_factor" else
-                           f"{mean('synth/' + k):.1%}" for k in keys)
-        lines.append(f"| {r['updates']:,} | {cells} | {per_step} |")
+        none_ended = mean(r, "synth/finished_trajectories") == 0  # length and score are then 0, not measured
+        cells = ["-" if none_ended and k in ("mean_trajectory_length", "mean_model_score") else
+                 fmt(k, mean(r, "synth/" + k)) for k in keys]
+        lines.append(f"| {r['updates']:,} | " + " | ".join(cells) + " |")
+    ages = sorted((k.removeprefix("synth/age").removesuffix("_candidates") for k in epochs[-1]
+                   if k.startswith("synth/age") and k.endswith("_candidates")), key=lambda a: int(a.split("-")[0]))
+    lines += ["", "| trajectory age | candidates | accepted | manifold | sensitivity | MC dropout | truncated |",
+              "|---|--:|--:|--:|--:|--:|--:|"]
+    for age in ages:
+        weights = np.array([np.sum(r[f"synth/age{age}_candidates"]) for r in epochs])
+        if not weights.sum():
+            continue
+        rate = lambda name, age=age, weights=weights: float(np.sum(
+            [np.sum(np.multiply(r[f"synth/age{age}_{name}_rate"], r[f"synth/age{age}_candidates"])) for r in epochs])
+            / max(weights.sum(), 1))
+        lines.append(f"| {age} | {weights.sum():,.0f} | {rate('acceptance'):.1%} | {rate('manifold_pass'):.1%} | "
+                     f"{rate('sensitivity_pass'):.1%} | {rate('mc_dropout_pass'):.1%} | {rate('truncation'):.1%} |")
     return lines + [""]
+
+
+def plot_arms(run_dirs: dict[str, Path], path: Path, title: str) -> None:
+    """Every arm's evaluation curve: mean over seeds with a min-max band."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from offrl.plotting import eval_curve
+
+    fig, ax = plt.subplots(figsize=(7, 4.5))
+    for arm, folder in run_dirs.items():
+        metrics = folder / "metrics.jsonl"
+        if not metrics.exists():
+            continue
+        updates, scores = eval_curve([json.loads(line) for line in metrics.read_text().splitlines()])
+        if len(updates):
+            ax.plot(updates, scores.mean(1), label=arm)
+            ax.fill_between(updates, scores.min(1), scores.max(1), alpha=0.15)
+    ax.set_xlabel("gradient updates")
+    ax.set_ylabel("D4RL normalised score")
+    ax.set_title(title)
+    ax.grid(alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
 
 
 def main(argv=None) -> int:
