@@ -17,7 +17,9 @@ so rollouts cut short by termination or truncation count only their live steps.
 sensitivity scope for freshly initialised world-model weights of the config's sizes (FLOPs do not depend on the
 weights) and one ReBRAC update, and prints XLA's FLOP counts (`cost_analysis()` of the backend it runs on): per
 candidate, per update, and a hybrid epoch's synthesis (rollouts x rollout_length candidates every synth_every
-updates) as a multiple of its updates. The encoder has no loops, so the count covers every cell.
+updates) as a multiple of its updates. The encoder has no loops, so the count covers every cell. It then counts one
+synthesis round with reset starts against one with window starts (the restarts' gathers and actor passes are
+what reset starts add).
 """
 
 import argparse
@@ -38,9 +40,10 @@ from offrl.seeds import seed_keys
 from offrl.training import load_training_data
 from world_model.dynamics import zero_hidden
 from world_model.model import WorldModelSpec, initial_world_model
-from world_model.rollouts import PolicyView, Simulator, candidate_statistics, synthesize
+from world_model.rollouts import PolicyView, Rollouts, Simulator, candidate_statistics, synthesize
 from world_model.sequences import make_trajectories, trajectory_arrays
 from world_model.train import dynamics_spec, world_model_for
+from world_model.vetting import Thresholds
 
 COST_CANDIDATES = 1024  # candidates per compiled vetting step: the count per candidate does not depend on it
 
@@ -65,6 +68,36 @@ def print_costs(config: morebrac.MoReBRACConfig, scopes: list[str]) -> None:
         per_candidate = compiled_cost(step.lower(wm, *window))["flops"] / b
         ratio = p.rollouts * p.rollout_length * per_candidate / (p.synth_every * update)
         print(f"| {scope} | {per_candidate / 1e6:.1f} | {ratio:.2f}x |", flush=True)
+    print_round_costs(config, spec, wm)
+
+
+def print_round_costs(config: morebrac.MoReBRACConfig, spec: WorldModelSpec, wm) -> None:
+    """XLA's FLOPs and bytes of one synthesis round (one step of its scan: XLA counts a loop body once, and both
+    starts run the same H steps) with reset starts against window starts, at `COST_CANDIDATES` rollouts."""
+    env, p = env_spec(config.env), config.morebrac
+    rng = np.random.default_rng(0)
+    rows = 10 * COST_CANDIDATES
+    arrays = {"observations": rng.standard_normal((rows, env.obs_dim)),
+              "actions": rng.uniform(-1, 1, (rows, env.action_dim)), "rewards": rng.standard_normal(rows),
+              "terminals": np.zeros(rows), "timeouts": np.arange(rows) % 100 == 99}  # episodes of 100 rows
+    traj = make_trajectories(trajectory_arrays(arrays), np.zeros(env.obs_dim), np.ones(env.obs_dim))
+    ac = rebrac.ActorCritic.create(config.rebrac, env.action_dim)
+    params = ac.init(jax.random.PRNGKey(0), env.obs_dim, env.action_dim).actor.params
+    policy = PolicyView(ac.actor.apply, jnp.zeros(env.obs_dim), jnp.ones(env.obs_dim))
+    thresholds = Thresholds(*(jnp.float32(x) for x in (1.0, 2.0, 1.0, 1.0, 0.5)))
+    costs = {}
+    for start in ("reset", "window"):
+        q = dataclasses.replace(p, rollouts=COST_CANDIDATES, rollout_start=start)
+        settings = morebrac.rollout_settings(q, thresholds, env)
+        live = Rollouts.fresh(spec.dynamics, COST_CANDIDATES if start == "reset" else 0)
+        round_ = jax.jit(lambda sim, traj, params, key, live, settings=settings: synthesize(
+            sim, traj, policy, params, key, settings, live))
+        costs[start] = compiled_cost(round_.lower(Simulator(spec, env, wm), traj, params, jax.random.PRNGKey(0), live))
+    print("| rollout start | GFLOP per round step | MB accessed per round step |\n|---|---|---|")
+    for start, cost in costs.items():
+        print(f"| {start} | {cost['flops'] / 1e9:.3f} | {cost['bytes accessed'] / 1e6:.1f} |")
+    print(f"reset against window starts: {costs['reset']['flops'] / costs['window']['flops']:.4f}x the FLOPs, "
+          f"{costs['reset']['bytes accessed'] / costs['window']['bytes accessed']:.4f}x the bytes")
 
 
 def main() -> None:
