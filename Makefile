@@ -9,7 +9,7 @@ install:
 
 # Make a small hopper dataset with the collector, train a small world model and MoReBRAC briefly, evaluate, plot.
 demo: install
-	$(PYTHON) -m offrl.collect --env hopper --policy random --steps 50000 --workers 2 --out $(DEMO_DATA)
+	$(PYTHON) -m offrl.collect --env hopper --policy random --steps 50000 --workers 2 --out $(DEMO_DATA) --overwrite
 	rm -rf runs/demo
 	$(PYTHON) algorithms/morebrac.py --config configs/demo_hopper.yaml
 	@echo "learning curve: runs/demo/learning_curve.png, scores: runs/demo/final_scores.json"

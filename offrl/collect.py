@@ -55,12 +55,17 @@ def _rollout_job(args):
 
 
 def collect(env: str, policy: str, steps: int, out: str, noise: float = 0.0, workers: int = 1,
-            seed: int = 0) -> Path:
-    """Collect `steps` transitions with `workers` processes and write them to `out` (D4RL's layout)."""
+            seed: int = 0, overwrite: bool = True) -> Path:
+    """Collect `steps` transitions with `workers` processes and write them to `out` (D4RL's layout); an existing
+    `out` is replaced only with `overwrite` (the command line's `--overwrite`)."""
     if steps < 2:
         raise ConfigError(f"--steps must be at least 2, got {steps}")
     if workers < 1:
         raise ConfigError(f"--workers must be at least 1, got {workers}")
+    if not noise >= 0:
+        raise ConfigError(f"--noise is the std of the action noise and must be 0 or more, got {noise}")
+    if not overwrite and Path(out).exists():
+        raise ConfigError(f"--out {out} exists: add --overwrite to replace it, or write to another file")
     try:
         spec = env_spec(env)
     except ValueError as error:
@@ -93,17 +98,21 @@ def collect(env: str, policy: str, steps: int, out: str, noise: float = 0.0, wor
 
 
 def main(argv=None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter,
-                                     allow_abbrev=False)
+    class Formatter(argparse.RawDescriptionHelpFormatter, argparse.ArgumentDefaultsHelpFormatter):
+        pass
+
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=Formatter, allow_abbrev=False)
     parser.add_argument("--env", required=True, help="hopper, halfcheetah or walker2d")
     parser.add_argument("--policy", default="random", help="'random', a SAC .npz or a project actor_seed<k>.npz")
     parser.add_argument("--steps", type=int, required=True, help="number of transitions to collect")
     parser.add_argument("--out", required=True, help="hdf5 file to write")
     parser.add_argument("--noise", type=float, default=0.0, help="std of Gaussian action noise")
     parser.add_argument("--workers", type=int, default=1, help="parallel collector processes")
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--seed", type=int, default=0, help="worker w of the run draws from seed * 1000 + w")
+    parser.add_argument("--overwrite", action="store_true", help="replace --out if it exists")
     args = parser.parse_args(argv)
-    path = collect(args.env, args.policy, args.steps, args.out, args.noise, args.workers, args.seed)
+    path = collect(args.env, args.policy, args.steps, args.out, args.noise, args.workers, args.seed,
+                   overwrite=args.overwrite)
     with h5py.File(path, "r") as f:
         arrays = {k: f[k][()] for k in ("rewards", "terminals", "timeouts")}
     returns = episode_returns(arrays)

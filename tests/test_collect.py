@@ -108,3 +108,18 @@ def test_project_actor_round_trip(tmp_path):
     collect("hopper", str(tmp_path / "actor.npz"), 50, str(out), noise=0.1)
     with h5py.File(out) as f:
         assert f["metadata/noise"][()] == pytest.approx(0.1)
+
+
+def test_the_command_refuses_to_overwrite_a_file_or_to_take_a_negative_noise(tmp_path):
+    from offrl.config import ConfigError
+
+    out = tmp_path / "kept.hdf5"
+    out.write_bytes(b"someone's data")
+    with pytest.raises(ConfigError, match="exists: add --overwrite"):
+        main(["--env", "hopper", "--steps", "20", "--out", str(out)])
+    assert out.read_bytes() == b"someone's data"
+    main(["--env", "hopper", "--steps", "20", "--out", str(out), "--overwrite"])
+    with h5py.File(out, "r") as f:
+        assert f["rewards"].shape == (20,)
+    with pytest.raises(ConfigError, match="--noise is the std"):
+        main(["--env", "hopper", "--steps", "20", "--out", str(tmp_path / "other.hdf5"), "--noise", "-0.3"])
