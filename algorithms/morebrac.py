@@ -357,7 +357,27 @@ def calibrate_thresholds(p: MoReBRACParams, wm_spec, wm, traj, seed: int,
                             calibrate(p.l_p, stats["p"]))
     summary = {k: float(v) for k, v in thresholds._asdict().items()}
     print("vetting thresholds: " + ", ".join(f"{k} = {v:.4g} ({getattr(p, k)})" for k, v in summary.items()))
+    for warning in threshold_warnings(thresholds, stats, p):
+        print(f"warning: {warning}")
     return thresholds, summary
+
+
+def threshold_warnings(thresholds: Thresholds, stats: dict, p: MoReBRACParams) -> list[str]:
+    """What a threshold that passes no real window (or, for E_max, truncates every one) implies: the filter would
+    reject every synthetic candidate, which no error would show."""
+    passes = {"E_t": (stats["p"], p.use_vae), "S_t": (stats["sensitivity"], p.use_sensitivity),
+              "D_t": (stats["mc_std"], p.use_mc_dropout)}
+    out = []
+    for name, (values, on) in passes.items():
+        share = float(np.mean(np.asarray(values) <= getattr(thresholds, name)))
+        if on and share == 0.0:
+            out.append(f"morebrac.{name} = {getattr(p, name)} ({getattr(thresholds, name):.4g}) passes none of the "
+                       f"{len(values)} real windows it was checked on, so it will reject every synthetic candidate; "
+                       f"a quantile such as q0.95 sits inside the data's range")
+    if p.use_vae and float(np.mean(np.asarray(stats["p"]) > thresholds.E_max)) == 1.0:
+        out.append(f"morebrac.E_max = {p.E_max} ({thresholds.E_max:.4g}) truncates every real window it was checked "
+                   f"on, so every rollout will end at its first step")
+    return out
 
 
 def member_sweep(config: MoReBRACConfig, env: EnvSpec, normalizer: StateNormalizer,

@@ -423,3 +423,12 @@ def test_ablation_configs_reach_the_algorithm(world, hopper_random_file):
     with pytest.raises(ValueError, match="multiple of morebrac.synth_every"):
         config.morebrac.synth_every = 3
         morebrac.make_morebrac(config, env_spec("hopper"), thresholds, StateNormalizer.identity(11))
+
+
+def test_a_threshold_that_passes_no_real_window_is_warned_about():
+    stats = {"p": np.linspace(1, 5, 50), "sensitivity": np.linspace(0, 1, 50), "mc_std": np.linspace(0, 1, 50)}
+    p = MoReBRACParams(E_t="-1", E_max="0.5")
+    warnings = morebrac.threshold_warnings(Thresholds(-1.0, 0.5, 0.9, 0.9, 3.0), stats, p)
+    assert len(warnings) == 2 and "morebrac.E_t = -1" in warnings[0] and "every rollout" in warnings[1]
+    assert morebrac.threshold_warnings(Thresholds(4.0, 5.0, 0.9, 0.9, 3.0), stats, MoReBRACParams()) == []
+    assert morebrac.threshold_warnings(Thresholds(-1.0, 0.5, 0.9, 0.9, 3.0), stats, MoReBRACParams(use_vae=False)) == []
