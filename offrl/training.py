@@ -30,7 +30,7 @@ from offrl.datasets import Dataset, StateNormalizer, Transitions, dataset_from_a
 from offrl.evaluation import Evaluator
 from offrl.networks import export_actor
 from offrl.plotting import plot_learning_curve
-from offrl.run_dir import RunDir, read_checkpoint
+from offrl.run_dir import RunDir, RunDirError, read_checkpoint
 from offrl.seeds import seed_keys, seed_placement, vmap_seeds
 from offrl.sweep import Sweep, member_keys, setting_config, setting_folder, write_sweep_json
 from offrl.sweep import label as sweep_label
@@ -160,6 +160,10 @@ def train(config: TrainConfig, algorithm: Algorithm, dataset: Dataset, normalize
     state = init(placement.seeds(placement.pad(keys)))
     if config.resume:
         state, start = run.load_checkpoint(placement.unpad(state))
+        if start > config.num_epochs:  # before config.yaml is rewritten: it would contradict the results kept
+            raise RunDirError(f"--resume {run.path}: the run has trained {start} epochs, more than --num_epochs "
+                              f"{config.num_epochs}, and its results are of {start}; resume with --num_epochs "
+                              f"{start} or more, or train a new run")
         state = placement.pad(state)
     else:
         start = 0

@@ -52,6 +52,14 @@ def test_resume_writes_what_the_run_now_is(finished, tmp_path):
     assert cell.runs[0].updates == (12, 12)  # configured and reached agree: the table builder sees one run
 
 
+def test_resume_refuses_a_schedule_shorter_than_what_was_trained(finished, tmp_path):
+    folder = copy_of(finished, tmp_path)
+    before = {p.name: p.read_bytes() for p in folder.iterdir() if p.is_file()}
+    with pytest.raises(RunDirError, match=r"has trained 2 epochs, more than --num_epochs 1.*--num_epochs 2 or more"):
+        rebrac.main(["--resume", str(folder), "--num_epochs", "1"])
+    assert {p.name: p.read_bytes() for p in folder.iterdir() if p.is_file()} == before  # config.yaml kept too
+
+
 def test_resume_refuses_another_config_file_and_changed_settings(finished, tmp_path):
     folder = copy_of(finished, tmp_path)
     with pytest.raises(ConfigError, match=rf"--resume {folder} continues that run with its own config.*--config "
