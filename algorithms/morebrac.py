@@ -174,10 +174,8 @@ def check_schedule_fits(config: TrainConfig, p: MoReBRACParams, name: str, r, se
 
 
 def batch_counts(p: MoReBRACParams, batch_size: int) -> tuple[int, int, int]:
-    """Exact (offline, synthetic, salient) rows per batch; without the PRB its share goes to synthetic."""
-    total = p.offline_fraction + p.synthetic_fraction + p.salient_fraction
-    if abs(total - 1.0) > 1e-6:
-        raise ValueError(f"morebrac batch fractions must sum to 1, got {total}")
+    """Exact (offline, synthetic, salient) rows per batch (the fractions sum to 1: MoReBRACParams.validate);
+    without the PRB its share goes to synthetic."""
     offline = round(batch_size * p.offline_fraction)
     salient = round(batch_size * p.salient_fraction) if p.use_prb else 0
     return offline, batch_size - offline - salient, salient
@@ -250,14 +248,7 @@ def make_morebrac(config: MoReBRACConfig, env: EnvSpec, thresholds: Thresholds, 
     live = p.rollouts if p.rollout_start == "reset" else 0
     ages = age_labels(settings.time_limit if p.rollout_start == "reset" else p.rollout_length)
     policy = PolicyView(ac.actor.apply, jnp.asarray(normalizer.mean), jnp.asarray(normalizer.std))
-    if config.updates_per_epoch % p.synth_every:
-        raise ValueError(f"updates_per_epoch ({config.updates_per_epoch}) must be a multiple of "
-                         f"{name}.synth_every ({p.synth_every})")
-    if p.synth_every % r.policy_freq:
-        raise ValueError(f"{name}.synth_every ({p.synth_every}) must be a multiple of {ac.section}.policy_freq")
-    if p.warmup_updates % config.updates_per_epoch:
-        raise ValueError(f"{name}.warmup_updates ({p.warmup_updates}) must be a multiple of updates_per_epoch "
-                         f"({config.updates_per_epoch}): warm-up epochs and hybrid epochs are separate programs")
+    check_schedule_fits(config, p, name, r, ac.section)  # checked at load already; a caller may pass another p
     offline_epoch = make_epoch(ac, config.updates_per_epoch, config.scan_unroll)
 
     def init(key):
