@@ -82,6 +82,10 @@ PRESETS = {
     # sizes of the collected files, stage-1 overrides, training overrides per algorithm, epochs between evaluations
     "full": {"steps": {"random": 1_000_000, "medium": 1_000_000, "expert": 1_000_000, "mixed": 300_000}, "wm": [],
              "train": {}, "eval_every": 25},
+    # full sizes and files at 150k updates, synthesis from 20k: a first look at one dataset in about 10 GPU minutes
+    "short": {"steps": {"random": 1_000_000, "medium": 1_000_000, "expert": 1_000_000, "mixed": 300_000}, "wm": [],
+              "train": {"all": ["--num_epochs", "150"], "morebrac": ["--morebrac.warmup_updates", "20000"]},
+              "eval_every": 10},
     "small": {"steps": dict.fromkeys(KINDS, 200_000),
               "wm": ["--world_model.lstm_layers", "2", "--world_model.lstm_hidden", "64", "--world_model.gru_hidden",
                      "128", "--world_model.batch_size", "128", "--world_model.max_epochs", "8",
