@@ -66,9 +66,23 @@ def d4rl_file_name(dataset: str) -> str:
     return f"{spec.name}_{kind.replace('-', '_')}-{version}.hdf5"
 
 
+def _named_env(dataset: str) -> EnvSpec | None:
+    """The environment a D4RL name belongs to; None for no name, a Minari id or a label of the user's own."""
+    if not dataset or dataset.startswith("minari:"):
+        return None
+    try:
+        return parse_dataset_name(dataset)[0]
+    except ValueError:
+        return None
+
+
 def resolve_dataset(dataset: str = "", dataset_path: str = "", env: str = "") -> tuple[Path, EnvSpec | None]:
     """Where a dataset lives and which environment it belongs to (None: read it from the file's metadata)."""
     spec = env_spec(env) if env else None
+    named = _named_env(dataset)
+    if spec is not None and named is not None and named != spec:
+        raise DatasetError(f"dataset {dataset!r} is a {named.name} dataset but env is {spec.name!r}: name a "
+                           f"{spec.name} dataset, or clear it (--dataset '') when dataset_path is a {spec.name} file")
     if dataset_path:
         path = Path(dataset_path).expanduser()
         if not path.exists():
@@ -219,6 +233,13 @@ def episode_returns(arrays: dict[str, np.ndarray]) -> np.ndarray:
     return np.bincount(episode_id, weights=arrays["rewards"].astype(np.float64))
 
 
+def _known_env(name: str) -> EnvSpec | None:
+    try:
+        return env_spec(name)
+    except ValueError:
+        return None
+
+
 def load_arrays(dataset: str = "", dataset_path: str = "", env: str = "") -> tuple[dict, EnvSpec, str, np.ndarray]:
     """The checked flat D4RL arrays of a dataset, its environment, its source and its episode returns."""
     path, spec = resolve_dataset(dataset, dataset_path, env)
@@ -236,6 +257,9 @@ def load_arrays(dataset: str = "", dataset_path: str = "", env: str = "") -> tup
         except ValueError as error:
             raise DatasetError(f"{path}: its metadata names {error}; set `env` if the data are of one of them") \
                 from None
+    elif file_env and _known_env(file_env) not in (None, spec):
+        raise DatasetError(f"{path}: its metadata says it was made in {file_env}, but this run is for {spec.name}; "
+                           f"give a {spec.name} file, or set env (and dataset) to the file's environment")
     validate_arrays(arrays, spec, str(path))
     returns = episode_returns(arrays) if returns is None else returns
     return arrays, spec, str(path), returns

@@ -128,6 +128,21 @@ def test_environment_comes_from_metadata_or_must_be_given(tmp_path, hopper_rando
         load_dataset(dataset_path=write_d4rl(tmp_path / "f.hdf5", **hopper_arrays(4)))
 
 
+def test_a_dataset_name_or_file_of_another_environment_is_refused(tmp_path):
+    path = write_d4rl(tmp_path / "f.hdf5", **hopper_arrays(4))
+    with pytest.raises(DatasetError, match="'halfcheetah-medium-v2' is a halfcheetah dataset but env is 'hopper'"):
+        load_dataset(dataset="halfcheetah-medium-v2", dataset_path=path, env="hopper")
+    with h5py.File(path, "a") as f:
+        f["metadata/env"] = "Walker2d-v4"
+    with pytest.raises(DatasetError, match="made in Walker2d-v4, but this run is for hopper"):
+        load_dataset(dataset_path=path, env="hopper")
+    with h5py.File(path, "a") as f:
+        del f["metadata/env"]
+        f["metadata/env"] = "Hopper-v4"
+    assert load_dataset(dataset="hopper-medium-v2", dataset_path=path, env="hopper").spec.name == "hopper"
+    assert load_dataset(dataset="my own label", dataset_path=path, env="hopper").spec.name == "hopper"
+
+
 def write_minari(folder, episodes, env_id="Hopper-v5"):
     """A Minari dataset folder in Minari 0.5's layout."""
     (folder / "data").mkdir(parents=True)
