@@ -37,6 +37,8 @@ from offrl.cli import ExpectedError
 from offrl.config import dataset_label, section_fields
 
 CHECKPOINT_MAGIC = b"OFFRL-CHECKPOINT-1\n"
+# What flax's msgpack_restore (and json.loads) raise on bytes that are not what was written: garbage, not a bug.
+DECODE_ERRORS = (ValueError, TypeError, KeyError, IndexError, msgpack.exceptions.UnpackException)
 # The files a run writes: a folder holding any of them holds a run.
 RUN_FILES = ("config.yaml", "run.json", "metrics.jsonl", "checkpoint.msgpack", "final_scores.json")
 
@@ -86,14 +88,20 @@ def folder_sections(folder: Path) -> tuple[str, ...]:
 
 
 def write_atomic(path: Path, data: bytes) -> None:
+    """A temp file in the same folder, then renamed over `path`: a reader sees the old file or the new, never part."""
     tmp = path.with_name(path.name + ".tmp")
     tmp.write_bytes(data)
     os.replace(tmp, path)
 
 
+def checksum(data: bytes) -> str:
+    """The sha256 (hex) that checkpoints and world-model cache entries record of their bytes."""
+    return hashlib.sha256(data).hexdigest()
+
+
 def encode_checkpoint(payload: dict) -> bytes:
     body = flax.serialization.msgpack_serialize(payload)
-    return CHECKPOINT_MAGIC + hashlib.sha256(body).hexdigest().encode() + b"\n" + body
+    return CHECKPOINT_MAGIC + checksum(body).encode() + b"\n" + body
 
 
 def read_checkpoint(path: Path) -> dict:
@@ -104,8 +112,7 @@ def read_checkpoint(path: Path) -> dict:
     data = path.read_bytes()
     if data.startswith(CHECKPOINT_MAGIC):
         header, _, body = data[len(CHECKPOINT_MAGIC):].partition(b"\n")
-        digest = hashlib.sha256(body).hexdigest().encode()
-        if header != digest:
+        if header != checksum(body).encode():
             raise RunDirError(f"{path}: checksum mismatch ({len(data)} bytes): the checkpoint was truncated or "
                               f"changed after it was written, so the run cannot resume from it; start it again "
                               f"under a new --run_name")
@@ -114,7 +121,7 @@ def read_checkpoint(path: Path) -> dict:
         body, verified = data, False
     try:
         payload = flax.serialization.msgpack_restore(body)
-    except (ValueError, TypeError, KeyError, IndexError, msgpack.exceptions.UnpackException) as error:  # garbage
+    except DECODE_ERRORS as error:
         raise RunDirError(f"{path}: not a checkpoint of this project ({len(data)} bytes that do not decode: "
                           f"{type(error).__name__}: {error})") from None
     if not isinstance(payload, dict) or not {"state", "epoch"} <= set(payload):
