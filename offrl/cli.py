@@ -1,10 +1,10 @@
 """What every script's `if __name__ == "__main__":` runs: expected errors as one line, without a traceback.
 
 An expected error is one the user can act on from its message alone: a config (offrl.config.ConfigError), a
-dataset (offrl.datasets.DatasetError), a run folder or checkpoint (offrl.run_dir.RunDirError), a run that diverged
-(offrl.training.TrainingDiverged). They derive from `ExpectedError`; `run_main` prints "error: <message>" to
-stderr and exits with status 2 (a config) or 1 (the others). Anything else is a bug and keeps its traceback, and
-OFFRL_DEBUG=1 keeps it for expected errors too.
+dataset (offrl.datasets.DatasetError), a run folder or checkpoint (offrl.run_dir.RunDirError), a world-model cache
+entry or folder (world_model.cache.CacheError), a run that diverged (offrl.training.TrainingDiverged). They derive
+from `ExpectedError`; `run_main` prints "error: <message>" to stderr and exits with status 2 (a config) or 1 (the
+others). Anything else is a bug and keeps its traceback, and OFFRL_DEBUG=1 keeps it for expected errors too.
 """
 
 from __future__ import annotations

@@ -311,7 +311,7 @@ def test_cache_key_is_the_content_of_the_data(tmp_path, hopper_random_file, monk
     digest = cache.data_digest(sequences.load_trajectories([("", hopper_random_file)], "hopper")[0])
     folder = tmp_path / "cache" / f"hopper-{cache.fingerprint(cfg, digest, 'hopper')}"
     folder.mkdir(parents=True)
-    (folder / "model.msgpack").write_bytes(b"")
+    (folder / cache.MANIFEST).write_bytes(b"")  # the mark of a whole entry (`load` is replaced below)
 
     def no_training(*args, **kwargs):
         raise AssertionError("retrained on the same data")

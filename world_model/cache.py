@@ -2,14 +2,19 @@
 
     <cache_dir>/<env>-<fingerprint>/model.msgpack   the frozen WorldModel (flax msgpack)
                                     spec.json       its WorldModelSpec, without the LSTM schedule
-                                    report.json     stage 1's report
+                                    report.json     stage 1's report of this model
+                                    manifest.json   the format and the sha256 of the three files, written last
 
 The fingerprint (`fingerprint`) hashes the world-model settings (all but NOT_FINGERPRINTED, which do not change the
-model, and DATA_LOCATIONS, which only say where the data are), the environment, and the content of the data the
-model trains on (`data_digest`: a sha256 over the merged arrays' names, dtypes, shapes and bytes). So the same data
-read from another path or on another machine hit the cache, a rewritten file with the same arrays too, and one
-changed value does not. The LSTM schedule is no part of the model (world_model/lstm.py): an entry stores none and
-is loaded to run on the schedule of the config that looks it up.
+model, and DATA_LOCATIONS, which only say where the data are), the environment, the content of the data the
+model trains on (`data_digest`: a sha256 over the merged arrays' names, dtypes, shapes and bytes) and the entry
+FORMAT. So the same data read from another path or on another machine hit the cache, a rewritten file with the
+same arrays too, and one changed value does not. The LSTM schedule is no part of the model (world_model/lstm.py):
+an entry stores none and is loaded to run on the schedule of the config that looks it up.
+
+Every file is written atomically (offrl.run_dir.write_atomic) and the manifest last, so a folder with a manifest
+holds a whole entry; `load` checks every file against it. A damaged entry is a CacheError naming the file, never
+retrained on its own: corruption should be seen, not hidden behind minutes of silent training.
 """
 
 from __future__ import annotations
@@ -17,20 +22,29 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
-import os
 from pathlib import Path
 
 import flax.serialization
 import numpy as np
 
+from offrl.cli import ExpectedError
+from offrl.run_dir import DECODE_ERRORS, checksum, write_atomic
 from world_model.dynamics import DynamicsSpec
 from world_model.lstm import resolve_schedule, stack_cell_params
 from world_model.model import WorldModel, WorldModelSpec, initial_world_model
 
+# In the fingerprint: entries of the unchecksummed format 1 (no manifest) sit in folders no lookup names, so misses.
+FORMAT = 2
+ENTRY_FILES = ("model.msgpack", "spec.json", "report.json")
+MANIFEST = "manifest.json"
 # Settings that do not change the trained model: where it is cached, and the order of the LSTM's operations.
 NOT_FINGERPRINTED = ("cache_dir", "lstm_schedule")
 # Where the training data are found: the key holds the data's content instead (`data_digest`).
 DATA_LOCATIONS = ("datasets", "dataset_paths")
+
+
+class CacheError(ExpectedError):
+    """A cache entry or folder that cannot be used; the message names it and says what to do."""
 
 
 def data_digest(arrays: dict) -> str:
@@ -47,7 +61,7 @@ def fingerprint(wm, digest: str, env: str) -> str:
     """What a cached model depends on: its settings (a `WorldModelConfig`, less NOT_FINGERPRINTED and
     DATA_LOCATIONS), its environment and the content of its training data (`data_digest` of the merged arrays)."""
     settings = {k: v for k, v in dataclasses.asdict(wm).items() if k not in NOT_FINGERPRINTED + DATA_LOCATIONS}
-    blob = json.dumps({"env": env, "settings": settings, "data": digest}, sort_keys=True)
+    blob = json.dumps({"format": FORMAT, "env": env, "settings": settings, "data": digest}, sort_keys=True)
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
 
@@ -56,30 +70,91 @@ def lookup(wm, digest: str, env: str) -> tuple[Path, tuple[WorldModel, WorldMode
     this environment, and that model, its spec (on `wm`'s resolved LSTM schedule) and report when the folder holds
     one (None when not)."""
     folder = Path(wm.cache_dir).expanduser() / f"{env}-{fingerprint(wm, digest, env)}"
-    if not (folder / "model.msgpack").exists():
+    # No manifest is a miss: it is written last, so its absence means no save finished here and nothing is lost.
+    if not (folder / MANIFEST).exists():
         return folder, None
     return folder, load(folder, resolve_schedule(wm.lstm_schedule))
 
 
-def save(folder: Path, wm: WorldModel, spec: WorldModelSpec, report: dict) -> None:
-    """Write the model last and atomically: a folder with a model.msgpack holds a whole entry."""
-    folder.mkdir(parents=True, exist_ok=True)
-    (folder / "report.json").write_text(json.dumps(report, indent=2))
+def entry_files(wm: WorldModel, spec: WorldModelSpec, report: dict) -> dict[str, bytes]:
+    """The bytes of an entry's files (ENTRY_FILES), the manifest aside."""
     raw = dataclasses.asdict(spec)
     raw["dynamics"].pop("lstm_schedule")
-    (folder / "spec.json").write_text(json.dumps(raw))
-    tmp = folder / "model.msgpack.tmp"
-    tmp.write_bytes(flax.serialization.msgpack_serialize(flax.serialization.to_state_dict(wm)))
-    os.replace(tmp, folder / "model.msgpack")
+    return {"model.msgpack": flax.serialization.msgpack_serialize(flax.serialization.to_state_dict(wm)),
+            "spec.json": json.dumps(raw).encode(), "report.json": json.dumps(report, indent=2).encode()}
+
+
+def manifest(files: dict[str, bytes]) -> bytes:
+    return json.dumps({"format": FORMAT, "sha256": {name: checksum(data) for name, data in files.items()}},
+                      indent=2).encode()
+
+
+def save(folder: Path, wm: WorldModel, spec: WorldModelSpec, report: dict) -> None:
+    """Every file atomically and the manifest last: a folder with a manifest holds a whole entry."""
+    folder.mkdir(parents=True, exist_ok=True)
+    (folder / MANIFEST).unlink(missing_ok=True)  # an overwrite cut short is then a miss, not a checksum error
+    files = entry_files(wm, spec, report)
+    for name, data in files.items():
+        write_atomic(folder / name, data)
+    write_atomic(folder / MANIFEST, manifest(files))
+
+
+def damaged(path: Path, what: str) -> CacheError:
+    return CacheError(f"{path}: {what}; delete {path.parent} to retrain the world model on the next run, or pass "
+                      f"another --world_model.cache_dir")
+
+
+def verified_files(folder: Path) -> dict[str, bytes]:
+    """The bytes of the entry's files, each checked against the manifest's sha256; a CacheError naming the file
+    that is missing, changed or truncated."""
+    path = folder / MANIFEST
+    try:
+        held = json.loads(path.read_bytes())
+        version, sums = held["format"], held["sha256"]
+    except (OSError, *DECODE_ERRORS) as error:
+        raise damaged(path, f"not a readable manifest ({type(error).__name__}: {error})") from None
+    if version != FORMAT:
+        raise damaged(path, f"an entry of format {version}, made by another version of this project (it reads "
+                            f"format {FORMAT})")
+    files = {}
+    for name in ENTRY_FILES:
+        try:
+            files[name] = (folder / name).read_bytes()
+        except OSError as error:
+            raise damaged(folder / name, f"not readable ({error.strerror or error})") from None
+        if checksum(files[name]) != sums.get(name):
+            raise damaged(folder / name, f"checksum mismatch ({len(files[name])} bytes): changed or truncated "
+                                         f"after it was written")
+    return files
+
+
+def spec_from_json(data: bytes, lstm_schedule: str) -> WorldModelSpec:
+    raw = json.loads(data)
+    dynamics = {k: v for k, v in raw.pop("dynamics").items() if k != "lstm_schedule"}
+    return WorldModelSpec(DynamicsSpec(**dynamics, lstm_schedule=lstm_schedule), **raw)
+
+
+def model_from_msgpack(spec: WorldModelSpec, data: bytes) -> WorldModel:
+    state = flax.serialization.msgpack_restore(data)
+    # A model cached in the per-cell layout (one OptimizedLSTMCell per layer) loads too: the same numbers.
+    state["dynamics_params"] = stack_cell_params(state["dynamics_params"], spec.dynamics.lstm_layers)
+    return flax.serialization.from_state_dict(initial_world_model(spec), state)
+
+
+def decoded(path: Path, decode, data: bytes):
+    """decode(data); bytes that match the manifest yet do not decode were written by another version of the code."""
+    try:
+        return decode(data)
+    except DECODE_ERRORS as error:
+        raise damaged(path, f"does not decode to this version's world model ({type(error).__name__}: {error})"
+                      ) from None
 
 
 def load(folder: Path, lstm_schedule: str = "layers") -> tuple[WorldModel, WorldModelSpec, dict]:
-    """The model saved in `folder`, its spec set to run the LSTM on `lstm_schedule`, and its report."""
-    raw = json.loads((folder / "spec.json").read_text())
-    dynamics = {k: v for k, v in raw.pop("dynamics").items() if k != "lstm_schedule"}
-    spec = WorldModelSpec(DynamicsSpec(**dynamics, lstm_schedule=lstm_schedule), **raw)
-    state = flax.serialization.msgpack_restore((folder / "model.msgpack").read_bytes())
-    # A model cached in the per-cell layout (one OptimizedLSTMCell per layer) loads too: the same numbers.
-    state["dynamics_params"] = stack_cell_params(state["dynamics_params"], spec.dynamics.lstm_layers)
-    wm = flax.serialization.from_state_dict(initial_world_model(spec), state)
-    return wm, spec, json.loads((folder / "report.json").read_text())
+    """The model saved in `folder`, its spec set to run the LSTM on `lstm_schedule`, and its report, every file
+    verified against the manifest (`verified_files`)."""
+    folder = Path(folder)
+    files = verified_files(folder)
+    spec = decoded(folder / "spec.json", lambda data: spec_from_json(data, lstm_schedule), files["spec.json"])
+    wm = decoded(folder / "model.msgpack", lambda data: model_from_msgpack(spec, data), files["model.msgpack"])
+    return wm, spec, decoded(folder / "report.json", json.loads, files["report.json"])
