@@ -1,5 +1,5 @@
 """The world-model cache's integrity: every file checked against the manifest, written atomically with the
-manifest last, damage named in one line."""
+manifest last, a cache folder that cannot be written refused before training, damage named in one line."""
 
 import json
 
@@ -8,6 +8,9 @@ import jax
 import numpy as np
 import pytest
 
+import world_model.train as wm_train
+from offrl.cli import run_main
+from offrl.config import TrainConfig
 from world_model import cache
 from world_model.cache import CacheError
 from world_model.dynamics import DynamicsSpec
@@ -122,3 +125,32 @@ def test_an_overwrite_cut_short_is_a_miss_not_the_old_entry(tmp_path, monkeypatc
     with pytest.raises(KeyboardInterrupt):
         cache.save(folder, model(seed=1), SPEC, REPORT)
     assert cache.lookup(cfg, "digest", "hopper") == (folder, None)
+
+
+def test_check_writable_really_writes(tmp_path):
+    blocker = tmp_path / "file"
+    blocker.write_text("a file, not a folder")
+    for folder in (blocker, blocker / "sub"):  # cannot be made, even by root
+        with pytest.raises(CacheError, match=f"world-model cache folder {folder} cannot be written"):
+            cache.check_writable(folder)
+    cache.check_writable(tmp_path / "new" / "entry")
+    assert list((tmp_path / "new" / "entry").iterdir()) == []  # the probe is gone
+
+
+def test_an_unwritable_cache_is_refused_before_stage_1_trains(tmp_path, hopper_random_file, monkeypatch, capsys):
+    blocker = tmp_path / "file"
+    blocker.write_text("")
+    cfg = WorldModelConfig(dataset_paths=[hopper_random_file], cache_dir=str(blocker / "sub"))
+
+    def no_training(*args, **kwargs):
+        raise AssertionError("trained a model the cache cannot keep")
+
+    monkeypatch.setattr(wm_train, "fit", no_training)
+    monkeypatch.delenv("OFFRL_DEBUG", raising=False)
+    with pytest.raises(SystemExit) as exit_:  # as a script's main would: through run_main
+        run_main(lambda argv: wm_train.world_model_for(TrainConfig(dataset_path=hopper_random_file, env="hopper"),
+                                                       cfg, log=lambda *_: None), [])
+    err = capsys.readouterr().err
+    assert exit_.value.code == 1 and len(err.splitlines()) == 1
+    assert err.startswith(f"error: world-model cache folder {blocker / 'sub'}/hopper-") and "(Not a directory)" in err
+    assert err.rstrip().endswith("pass a writable --world_model.cache_dir")

@@ -22,6 +22,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import tempfile
 from pathlib import Path
 
 import flax.serialization
@@ -74,6 +75,19 @@ def lookup(wm, digest: str, env: str) -> tuple[Path, tuple[WorldModel, WorldMode
     if not (folder / MANIFEST).exists():
         return folder, None
     return folder, load(folder, resolve_schedule(wm.lstm_schedule))
+
+
+def check_writable(folder: Path) -> None:
+    """`folder` can be made and written to (a file made and removed there), else a CacheError: checked before
+    training, so a model is never trained that cannot be kept."""
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryFile(dir=folder):
+            pass
+    except OSError as error:
+        raise CacheError(f"world-model cache folder {folder} cannot be written ({error.strerror or error}), so "
+                         f"stage 1 would train a model it cannot keep; pass a writable --world_model.cache_dir"
+                         ) from None
 
 
 def entry_files(wm: WorldModel, spec: WorldModelSpec, report: dict) -> dict[str, bytes]:

@@ -5,7 +5,7 @@
 The simulator learns from every dataset the config's `world_model` section lists (hopper random, medium and
 expert by default), so one model serves all runs on that environment. `world_model_for` reads the data once,
 looks the model up in the cache (world_model/cache.py: keyed by the settings and the content of the data), and
-on a miss trains on the arrays that were hashed and saves the result.
+on a miss checks that the cache folder can be written, trains on the arrays that were hashed and saves the result.
 
 Training: sliding windows of `history` steps; `horizon`-step autoregressive rollouts along the real actions (the
 model's own predictions fed back into the window, the GRU state carried, the loss summed over the steps, steps
@@ -27,7 +27,7 @@ from offrl.cli import run_main
 from offrl.config import FieldError, TrainConfig, at_least, in_range, load_config, positive_finite
 from offrl.datasets import DatasetError
 from offrl.envs import EnvSpec, parse_dataset_name
-from world_model.cache import data_digest, lookup, save
+from world_model.cache import check_writable, data_digest, lookup, save
 from world_model.dynamics import DeltaStats, DynamicsSpec, decode, init_dynamics, shift_window, zero_hidden
 from world_model.lstm import check_schedule, resolve_schedule
 from world_model.model import WorldModel, WorldModelSpec
@@ -317,6 +317,7 @@ def world_model_for(config: TrainConfig, wm_cfg: WorldModelConfig, log=print, lo
     if cached is not None:
         log(f"reusing the world model in {folder}")
         return (*cached, folder)
+    check_writable(folder)
     wm, spec, report = fit(wm_cfg, arrays, spec_env, log)
     report["datasets"] = files
     report["data_sha256"] = digest
