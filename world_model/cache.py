@@ -26,6 +26,7 @@ import tempfile
 from pathlib import Path
 
 import flax.serialization
+import jax
 import numpy as np
 
 from offrl.cli import ExpectedError
@@ -152,7 +153,8 @@ def model_from_msgpack(spec: WorldModelSpec, data: bytes) -> WorldModel:
     state = flax.serialization.msgpack_restore(data)
     # A model cached in the per-cell layout (one OptimizedLSTMCell per layer) loads too: the same numbers.
     state["dynamics_params"] = stack_cell_params(state["dynamics_params"], spec.dynamics.lstm_layers)
-    return flax.serialization.from_state_dict(initial_world_model(spec), state)
+    # Only the template's structure is read: traced (eval_shape), not computed, it costs no initialisation.
+    return flax.serialization.from_state_dict(jax.eval_shape(lambda: initial_world_model(spec)), state)
 
 
 def decoded(path: Path, decode, data: bytes):
