@@ -27,6 +27,7 @@ import re
 import sys
 import typing
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import ClassVar, TypeVar
 
 import pyrallis
@@ -487,8 +488,14 @@ def load_config(config_class: type[C], sections: str | tuple[str, ...] | None = 
         from offrl.sweep import check_sweep  # here: offrl.sweep reads this module
 
         check_sweep(config)  # every setting of the grid validated as a plain config with its values
-    if starts_run and config_class.algorithm and not resume and config.run_name:
-        run_dir.new_run_folder(config, config_class.algorithm)  # refused now, not after the data are read
+    if starts_run and config_class.algorithm:  # refused now, not after the data are read or stage 1 has trained
+        folder = resume or config.output_dir
+        reason = run_dir.unwritable(Path(folder))
+        if reason:
+            raise run_dir.RunDirError(f"{'--resume' if resume else 'output_dir'} {folder} cannot be written "
+                                      f"({reason}); pass a writable --output_dir")
+        if not resume and config.run_name:
+            run_dir.new_run_folder(config, config_class.algorithm)
     return config
 
 

@@ -14,8 +14,9 @@ A sweep's folder (offrl/sweep.py) holds config.yaml, run.json, metrics.jsonl (ev
 all members, sweep.json, and per setting a subfolder laid out as above whose run.json names the sweep.
 
 A folder is never reused by a new run: a `--run_name` whose folder holds a run is refused (`--resume` continues
-it). A checkpoint is `CHECKPOINT_MAGIC`, the sha256 of the payload, then the payload (msgpack of the state, the
-epoch and the algorithm); `read_checkpoint` checks all three and names the file in every error.
+it), unless the run there stopped before its first epoch (config.yaml and run.json only). A checkpoint is
+`CHECKPOINT_MAGIC`, the sha256 of the payload, then the payload (msgpack of the state, the epoch and the
+algorithm); `read_checkpoint` checks all three and names the file in every error.
 """
 
 from __future__ import annotations
@@ -57,6 +58,24 @@ def _jsonable(value):
 
 def holds_run(folder: Path) -> bool:
     return any((Path(folder) / name).exists() for name in RUN_FILES)
+
+
+def never_trained(folder: Path) -> bool:
+    """A run folder whose run stopped before its first epoch (config.yaml and run.json only): nothing to lose."""
+    folder = Path(folder)
+    return holds_run(folder) and not any((folder / name).exists() for name in RUN_FILES[2:])
+
+
+def unwritable(folder: Path) -> str:
+    """Why `folder` could not be made or written, or '': checked on its nearest existing ancestor, making nothing."""
+    existing = Path(folder).absolute()
+    while not existing.exists():
+        existing = existing.parent
+    if not existing.is_dir():
+        return f"{existing} is a file, not a folder"
+    if not os.access(existing, os.W_OK | os.X_OK):
+        return f"{existing} is not writable"
+    return ""
 
 
 def folder_algorithm(folder: Path) -> str:
@@ -255,7 +274,9 @@ def new_run_folder(config, algorithm: str) -> Path:
     root = Path(config.output_dir)
     if config.run_name:
         folder = root / config.run_name
-        if holds_run(folder):
+        if never_trained(folder):
+            print(f"note: reusing {folder}: the run there stopped before its first epoch")
+        elif holds_run(folder):
             raise RunDirError(f"{folder} already holds a run ({folder_algorithm(folder) or 'unknown algorithm'}); "
                               f"a new run never reuses a folder: `--resume {folder}` continues that one, or choose "
                               f"another --run_name")

@@ -77,9 +77,10 @@ def kept_checkpoint(run: RunDir, config: TrainConfig) -> str:
     if run.checkpoint_path.exists():
         epoch = read_checkpoint(run.checkpoint_path)["epoch"]
         return f"The last good checkpoint (epoch {epoch}) stays at {run.checkpoint_path}."
+    kept = f"{run.path} keeps the metrics so far" if (run.path / "metrics.jsonl").exists() else \
+        f"{run.path} holds no metrics, and a new run may reuse it"
     return (f"No checkpoint was written before it (the first comes with the evaluation at epoch "
-            f"{min(config.eval_every, config.num_epochs)}), so there is nothing to resume from; {run.path} keeps "
-            f"the metrics so far.")
+            f"{min(config.eval_every, config.num_epochs)}), so there is nothing to resume from; {kept}.")
 
 
 class Output(NamedTuple):
@@ -139,11 +140,11 @@ def train(config: TrainConfig, algorithm: Algorithm, dataset: Dataset, normalize
     if config.sweep and sweep is None:
         raise ConfigError(f"--sweep: {algorithm.name} does not support sweeps (docs/sweeps.md)")
     started = clock()
-    run = RunDir.create(config, algorithm.name)
     rows = config.num_seeds if sweep is None else len(sweep.settings) * config.num_seeds
     what = "seeds" if sweep is None else "members (settings x seeds)"
     placement = seed_placement(rows, config.num_devices, rows="num_seeds" if sweep is None else
                                "the sweep's members (settings x num_seeds)")
+    run = RunDir.create(config, algorithm.name)  # after what can refuse the devices: no folder for a refused run
     if placement.num_devices > 1:
         print(f"{rows} {what} on {placement.num_devices} devices, {rows // placement.num_devices} per device")
     if sweep is None:

@@ -12,8 +12,8 @@ import yaml
 import offrl.training
 from algorithms import rebrac, td3_bc
 from experiments.results import dataset_row, find_runs, group_cells
-from offrl.config import ConfigError, TrainConfig, check_resume_overrides
-from offrl.run_dir import RunDir, RunDirError, check_resumable, read_checkpoint
+from offrl.config import ConfigError, TrainConfig, check_resume_overrides, load_config
+from offrl.run_dir import RunDir, RunDirError, check_resumable, new_run_folder, read_checkpoint
 from tests.reference import nan_after_actor_steps
 
 TINY = ["--num_epochs", "2", "--updates_per_epoch", "4", "--eval_every", "2", "--eval_episodes", "1",
@@ -143,6 +143,27 @@ def test_divergence_before_the_first_checkpoint_says_none_was_written(tmp_path, 
     assert "critic_loss became NaN or inf in epoch 3" in message
     assert "No checkpoint was written before it (the first comes with the evaluation at epoch 4)" in message
     assert "stays at" not in message and not (tmp_path / "nan" / "checkpoint.msgpack").exists()
+    assert f"{tmp_path / 'nan'} keeps the metrics so far" in message  # epochs 1 and 2
+    config = TrainConfig(output_dir=str(tmp_path), run_name="early", wandb_mode="disabled", eval_every=4)
+    early = RunDir.create(config, "rebrac")  # as a run that diverges in its first epoch leaves its folder
+    assert offrl.training.kept_checkpoint(early, config).endswith(f"{early.path} holds no metrics, and a new run "
+                                                                  f"may reuse it.")
+    assert new_run_folder(config, "rebrac") == early.path
+    with pytest.raises(RunDirError, match="already holds a run"):
+        new_run_folder(dataclasses.replace(config, run_name="nan"), "rebrac")
+
+
+def test_a_run_refused_before_training_leaves_no_folder_and_an_unwritable_output_dir_is_refused_at_load(
+        tmp_path, hopper_random_file):
+    argv = ["--dataset_path", hopper_random_file, "--output_dir", str(tmp_path), "--run_name", "three", *TINY]
+    with pytest.raises(ValueError, match="num_devices"):
+        rebrac.main([*argv, "--num_devices", "3"])  # this machine has fewer devices, or 2 seeds do not split
+    assert not (tmp_path / "three").exists()
+    (tmp_path / "file").write_text("")
+    for bad in (tmp_path / "file", tmp_path / "file" / "runs"):
+        with pytest.raises(RunDirError, match=rf"output_dir {bad} cannot be written \({tmp_path / 'file'} is a "
+                                              rf"file, not a folder\); pass a writable --output_dir"):
+            load_config(rebrac.ReBRACConfig, "rebrac", ["--output_dir", str(bad)])
 
 
 def test_a_minari_run_is_named_after_its_dataset_id(tmp_path):
