@@ -61,6 +61,8 @@ from pathlib import Path
 
 import numpy as np
 
+from offrl.cli import HelpFormatter
+
 ROOT = Path(__file__).resolve().parent.parent
 # the nearest D4RL dataset's config
 CONFIG_OF = {"random": "random", "medium": "medium", "expert": "expert", "mixed": "medium_replay"}
@@ -130,20 +132,22 @@ class Job:
 
 def parse_args(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0],
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+                                     formatter_class=HelpFormatter)
     parser.add_argument("--status", metavar="OUT", help="print OUT/progress.md and exit")
-    parser.add_argument("--env", default="hopper", choices=["hopper", "halfcheetah", "walker2d"])
+    parser.add_argument("--env", default="hopper", choices=["hopper", "halfcheetah", "walker2d"],
+                        help="the environment")
     parser.add_argument("--dataset", default="random", choices=KINDS, help="the collected file the agents train on")
     parser.add_argument("--policy", help="the SAC behaviour policy (npz) for the medium and mixed files")
     parser.add_argument("--expert_policy", help="the expert behaviour policy (npz) for the expert file")
-    parser.add_argument("--out", type=Path)
-    parser.add_argument("--preset", default="full", choices=sorted(PRESETS))
+    parser.add_argument("--out", type=Path, help="the experiment's folder: data, world models, runs, logs, results")
+    parser.add_argument("--preset", default="full", choices=sorted(PRESETS),
+                        help="file and network sizes, updates (PRESETS in this file)")
     parser.add_argument("--algorithms", nargs="+", default=["rebrac", "morebrac", "morebrac_window",
                                                             "morebrac_authors"], choices=list(ARMS),
                         help="the arms to train (default: %(default)s)")
     parser.add_argument("--train_world_models", action="store_true",
                         help="train MoReBRAC's world model even when no model-based algorithm runs (to cache it)")
-    parser.add_argument("--num_seeds", type=int, default=3)
+    parser.add_argument("--num_seeds", type=int, default=3, help="seeds vmapped in each arm's run")
     parser.add_argument("--eval_every", type=int, help="epochs between evaluations (default: the preset's)")
     parser.add_argument("--budget_minutes", type=float, default=0.0,
                         help="wall-clock for the whole experiment; 0: no time limit on the training runs")

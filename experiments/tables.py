@@ -50,6 +50,7 @@ from experiments.results import (
     variant_order,
 )
 from experiments.runner import plan_main
+from offrl.cli import HelpFormatter
 from offrl.envs import DATASET_TYPES
 
 DASH = "–"
@@ -357,19 +358,20 @@ def main(argv: list[str] | None = None) -> int:
     extra = argv[argv.index("--") + 1:] if "--" in argv else []
     argv = argv[: argv.index("--")] if "--" in argv else argv
     parser = argparse.ArgumentParser(prog="python -m experiments.tables", description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+                                     formatter_class=HelpFormatter)
     sub = parser.add_subparsers(dest="command", required=True)
     with_ablations = [a.name for a in registry.ALGORITHMS if a.ablations]
-    plan = sub.add_parser("plan", help="print (or --run) the training commands; arguments after -- are passed on")
+    plan = sub.add_parser("plan", formatter_class=HelpFormatter,
+                          help="print (or --run) the training commands; arguments after -- are passed on")
     plan.add_argument("--algorithms", nargs="+", default=list(registry.NAMES), choices=list(registry.NAMES),
                       metavar="ALG", help=f"default: all of {' '.join(registry.NAMES)} (experiments/registry.py)")
     plan.add_argument("--datasets", nargs="*", default=[],
                       help="config names (hopper_medium) or files; default: every D4RL config in configs/")
-    plan.add_argument("--num_seeds", type=int, default=5, help="seeds vmapped in each run (default 5)")
-    plan.add_argument("--seed", type=int)
-    plan.add_argument("--num_epochs", type=int)
-    plan.add_argument("--updates_per_epoch", type=int)
-    plan.add_argument("--output_dir", default="runs")
+    plan.add_argument("--num_seeds", type=int, default=5, help="seeds vmapped in each run")
+    plan.add_argument("--seed", type=int, help="the first seed (default: the configs')")
+    plan.add_argument("--num_epochs", type=int, help="default: the configs'")
+    plan.add_argument("--updates_per_epoch", type=int, help="default: the configs'")
+    plan.add_argument("--output_dir", default="runs", help="where the run folders go")
     plan.add_argument("--ablation", action="store_true",
                       help=f"add each algorithm that has ablation flags ({', '.join(with_ablations)}), in full and "
                            f"with each flag off")
@@ -378,9 +380,9 @@ def main(argv: list[str] | None = None) -> int:
                       help="with --run: this many runs at a time, each logging to <output_dir>/<name>.log")
     for name, help_ in (("main", "main table: main.md, main.csv"), ("ablation", "ablation.md, ablation.csv"),
                         ("curves", "curves_<type>.png")):
-        p = sub.add_parser(name, help=help_)
+        p = sub.add_parser(name, formatter_class=HelpFormatter, help=help_)
         p.add_argument("runs", nargs="+", help="run folders, or folders holding them (searched recursively)")
-        p.add_argument("--out", type=Path, default=Path("docs/results"))
+        p.add_argument("--out", type=Path, default=Path("docs/results"), help="the folder the files are written to")
         p.add_argument("--updates", type=int, help="use only runs whose final evaluation was after N updates")
         if name != "ablation":
             p.add_argument("--algorithms", nargs="+", help="columns / lines and their order (default: all found)")
@@ -388,13 +390,15 @@ def main(argv: list[str] | None = None) -> int:
             p.add_argument("--algorithm", choices=with_ablations,
                            help="whose variants (default: the one algorithm with variants among the runs)")
         if name == "curves":
-            p.add_argument("--band", choices=("std", "minmax"), default="std")
+            p.add_argument("--band", choices=("std", "minmax"), default="std",
+                           help="the shaded band over seeds")
         else:
-            p.add_argument("--decimals", type=int, default=1)
-    sweep = sub.add_parser("sweep", help="a sweep run's table, a row per setting: sweep.md, sweep.csv")
+            p.add_argument("--decimals", type=int, default=1, help="digits after the point")
+    sweep = sub.add_parser("sweep", formatter_class=HelpFormatter,
+                           help="a sweep run's table, a row per setting: sweep.md, sweep.csv")
     sweep.add_argument("run", type=Path, help="the sweep's run folder (the one holding sweep.json)")
     sweep.add_argument("--out", type=Path, help="default: the sweep's run folder")
-    sweep.add_argument("--decimals", type=int, default=1)
+    sweep.add_argument("--decimals", type=int, default=1, help="digits after the point")
     args = parser.parse_args(argv)
     if extra and args.command != "plan":
         parser.error("arguments after -- are for plan only")

@@ -9,11 +9,21 @@ others). Anything else is a bug and keeps its traceback, and OFFRL_DEBUG=1 keeps
 
 from __future__ import annotations
 
+import argparse
 import os
 import sys
 from collections.abc import Callable
 
 DEBUG_VARIABLE = "OFFRL_DEBUG"
+
+
+class HelpFormatter(argparse.RawDescriptionHelpFormatter, argparse.ArgumentDefaultsHelpFormatter):
+    """The module docstring as written, and every option's default in --help (unless its help names it)."""
+
+    def _get_help_string(self, action):
+        if action.default is None or action.default is False or "default" in (action.help or ""):
+            return action.help
+        return super()._get_help_string(action)
 
 
 class ExpectedError(Exception):

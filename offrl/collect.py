@@ -17,7 +17,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-from offrl.cli import run_main
+from offrl.cli import HelpFormatter, run_main
 from offrl.config import ConfigError
 from offrl.datasets import episode_returns
 from offrl.envs import env_spec, make_env
@@ -98,10 +98,7 @@ def collect(env: str, policy: str, steps: int, out: str, noise: float = 0.0, wor
 
 
 def main(argv=None) -> None:
-    class Formatter(argparse.RawDescriptionHelpFormatter, argparse.ArgumentDefaultsHelpFormatter):
-        pass
-
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=Formatter, allow_abbrev=False)
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=HelpFormatter, allow_abbrev=False)
     parser.add_argument("--env", required=True, help="hopper, halfcheetah or walker2d")
     parser.add_argument("--policy", default="random", help="'random', a SAC .npz or a project actor_seed<k>.npz")
     parser.add_argument("--steps", type=int, required=True, help="number of transitions to collect")

@@ -69,7 +69,15 @@ def load_policy(policy: str, obs_dim: int, action_dim: int):
     path = Path(policy)
     if not path.exists():
         raise FileNotFoundError(f"policy file {policy!r} not found; use 'random' or a path to an .npz policy")
-    with np.load(path) as data:
+    try:
+        data = np.load(path)
+    except (ValueError, OSError):  # numpy reads anything that is not npz or npy as a pickle, and refuses it
+        data = None
+    is_npz = isinstance(data, np.lib.npyio.NpzFile)
+    if not is_npz:
+        raise ValueError(f"{policy}: not an .npz policy file; use 'random', a SAC .npz or a project "
+                         f"actor_seed<k>.npz")
+    with data:
         weights = dict(data)
     if all(k in weights for k in SAC_KEYS):
         loaded = TanhGaussianPolicy(weights)

@@ -92,6 +92,11 @@ def test_policy_errors(tmp_path):
     with pytest.raises(ValueError, match="neither a SAC policy"):
         load_policy(str(tmp_path / "odd.npz"), 11, 3)
     assert SAC_KEYS[0] == "latent_pi_0_weight"
+    (tmp_path / "data.hdf5").write_bytes(b"\x89HDF\r\n\x1a\n" + bytes(64))  # a dataset given as the policy
+    np.save(tmp_path / "one.npy", np.zeros(3))
+    for wrong in ("data.hdf5", "one.npy"):
+        with pytest.raises(ValueError, match=f"{wrong}: not an .npz policy file; use 'random', a SAC .npz"):
+            load_policy(str(tmp_path / wrong), 11, 3)
 
 
 def test_project_actor_round_trip(tmp_path):
