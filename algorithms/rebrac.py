@@ -180,23 +180,24 @@ class ActorCritic(NamedTuple):
         return state, info
 
 
+def policy_groups(updates_per_epoch: int, policy_freq: int, section: str) -> int:
+    """The epoch's groups of policy_freq updates (its scan structure); a whole number of them, else a FieldError."""
+    if updates_per_epoch % policy_freq:
+        raise FieldError("updates_per_epoch", f"must be a multiple of {section}.policy_freq ({policy_freq}), got "
+                                              f"{updates_per_epoch}")
+    return updates_per_epoch // policy_freq
+
+
 def check_multiple(config: TrainConfig, section: str) -> None:
-    """updates_per_epoch must be a whole number of policy_freq groups (the epoch's scan structure)."""
-    freq = getattr(config, section).policy_freq
-    if config.updates_per_epoch % freq:
-        raise FieldError("updates_per_epoch", f"must be a multiple of {section}.policy_freq ({freq}), got "
-                                              f"{config.updates_per_epoch}")
+    policy_groups(config.updates_per_epoch, getattr(config, section).policy_freq, section)
 
 
 def make_epoch(ac: ActorCritic, updates_per_epoch: int, unroll: int = 1):
     """One seed's epoch: `updates_per_epoch` updates as a scan over groups of policy_freq updates, each group on
     policy_freq fresh uniform batches."""
     p = ac.p
-    if updates_per_epoch % p.policy_freq:
-        raise ValueError(f"updates_per_epoch ({updates_per_epoch}) must be a multiple of "
-                         f"{ac.section}.policy_freq ({p.policy_freq})")
-
-    return uniform_epoch(ac.update_group, (p.policy_freq, p.batch_size), updates_per_epoch // p.policy_freq, unroll)
+    groups = policy_groups(updates_per_epoch, p.policy_freq, ac.section)
+    return uniform_epoch(ac.update_group, (p.policy_freq, p.batch_size), groups, unroll)
 
 
 def offline_algorithm(name: str, ac: ActorCritic, config: TrainConfig, obs_dim: int, action_dim: int) -> Algorithm:

@@ -25,7 +25,7 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from offrl.cli import ExpectedError
-from offrl.config import ConfigError, TrainConfig, dataset_label
+from offrl.config import ConfigError, TrainConfig, dataset_label, validate_config
 from offrl.datasets import Dataset, StateNormalizer, Transitions, dataset_from_arrays, load_dataset
 from offrl.evaluation import Evaluator
 from offrl.networks import export_actor
@@ -62,14 +62,6 @@ def load_training_data(config: TrainConfig, loaded: tuple | None = None) -> tupl
     normalizer = StateNormalizer.fit(obs) if config.normalize_states else StateNormalizer.identity(obs.shape[1])
     data = jax.device_put(normalizer.apply(dataset.transitions))
     return dataset, normalizer, data
-
-
-def check_schedule(config: TrainConfig) -> None:
-    for name in ("num_seeds", "num_epochs", "updates_per_epoch", "eval_every", "eval_episodes"):
-        if getattr(config, name) < 1:
-            raise ValueError(f"{name} must be at least 1, got {getattr(config, name)}")
-    if not config.time_limit_minutes >= 0:
-        raise ValueError(f"time_limit_minutes must be 0 (no limit) or more, got {config.time_limit_minutes}")
 
 
 def kept_checkpoint(run: RunDir, config: TrainConfig) -> str:
@@ -136,7 +128,7 @@ def train(config: TrainConfig, algorithm: Algorithm, dataset: Dataset, normalize
     setting's rows get their own subfolder of the run folder, written as a plain run's folder; `algorithm` is the
     plain one of the base config (its policy_params, act and warm-up schedule serve every member). The summary is
     then {"settings": [each setting's summary with its "values"], "run_dir"}."""
-    check_schedule(config)
+    validate_config(config)  # the load-time checks, for a config built in Python too
     if config.sweep and sweep is None:
         raise ConfigError(f"--sweep: {algorithm.name} does not support sweeps (docs/sweeps.md)")
     started = clock()
