@@ -125,19 +125,17 @@ def encode_checkpoint(payload: dict) -> bytes:
 
 def read_checkpoint(path: Path) -> dict:
     """The payload of a checkpoint file ({"state", "epoch", "algorithm"}), its checksum verified; a RunDirError
-    naming the file for anything else (truncated, changed, not a checkpoint). Files written before checksums
-    (a bare msgpack of state and epoch) load unverified, with a note."""
+    naming the file for anything else (truncated, changed, made by an older version, not a checkpoint)."""
     path = Path(path)
     data = path.read_bytes()
-    if data.startswith(CHECKPOINT_MAGIC):
-        header, _, body = data[len(CHECKPOINT_MAGIC):].partition(b"\n")
-        if header != checksum(body).encode():
-            raise RunDirError(f"{path}: checksum mismatch ({len(data)} bytes): the checkpoint was truncated or "
-                              f"changed after it was written, so the run cannot resume from it; start it again "
-                              f"under a new --run_name")
-        verified = True
-    else:
-        body, verified = data, False
+    if not data.startswith(CHECKPOINT_MAGIC):
+        raise RunDirError(f"{path}: not a checkpoint of this project's format (no {CHECKPOINT_MAGIC!r} header): "
+                          f"made by an older version, or another file; start the run again under a new --run_name")
+    header, _, body = data[len(CHECKPOINT_MAGIC):].partition(b"\n")
+    if header != checksum(body).encode():
+        raise RunDirError(f"{path}: checksum mismatch ({len(data)} bytes): the checkpoint was truncated or "
+                          f"changed after it was written, so the run cannot resume from it; start it again "
+                          f"under a new --run_name")
     try:
         payload = flax.serialization.msgpack_restore(body)
     except DECODE_ERRORS as error:
@@ -145,8 +143,6 @@ def read_checkpoint(path: Path) -> dict:
                           f"{type(error).__name__}: {error})") from None
     if not isinstance(payload, dict) or not {"state", "epoch"} <= set(payload):
         raise RunDirError(f"{path}: not a checkpoint of this project (no state and epoch in it)")
-    if not verified:
-        print(f"note: {path} was written before checkpoints had checksums; loaded unverified")
     return payload
 
 

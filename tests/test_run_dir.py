@@ -91,7 +91,7 @@ def corrupt(path, how):
 
 
 @pytest.mark.parametrize("how, message", [("truncated", "checksum mismatch"), ("bit flip", "checksum mismatch"),
-                                          ("garbage", "not a checkpoint of this project")])
+                                          ("garbage", "not a checkpoint of this project's format")])
 def test_a_damaged_checkpoint_is_refused_naming_the_file(finished, tmp_path, how, message):
     folder = copy_of(finished, tmp_path)
     corrupt(folder / "checkpoint.msgpack", how)
