@@ -53,6 +53,8 @@ import sys
 import tempfile
 import time
 
+from offrl.cli import HelpFormatter
+
 _STUBS = {
     "gym.py": '''"""Stub gym for bench/corl_processes.py: random data with hopper's shapes, 1-step episodes."""
 import os
@@ -286,7 +288,7 @@ def ours(args, seeds: int, data) -> float:
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0], formatter_class=HelpFormatter)
     parser.add_argument("--corl_script", required=True, help="a copy of CORL's algorithms/offline/rebrac.py")
     parser.add_argument("--processes", type=int, nargs="+", default=[1, 10, 30])
     parser.add_argument("--epochs", type=int, default=8, help="CORL's --num_epochs; epochs 2 .. E-1 are timed")

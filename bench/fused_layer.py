@@ -28,6 +28,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from offrl.cli import HelpFormatter
 from offrl.fused import fused_hidden_layer, interpret_here, pallas_layer, xla_layer
 
 
@@ -78,7 +79,7 @@ def check(interpret: bool) -> float:
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser()
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0], formatter_class=HelpFormatter)
     parser.add_argument("--members", type=int, nargs="+", default=[2, 20, 200], help="critics x seeds")
     parser.add_argument("--batch", type=int, default=1024)
     parser.add_argument("--width", type=int, default=256)

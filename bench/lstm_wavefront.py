@@ -27,6 +27,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from offrl.cli import HelpFormatter
 from world_model.dynamics import DeltaStats, DynamicsSpec, init_dynamics, zero_hidden
 from world_model.lstm import LSTM_SCHEDULES
 from world_model.model import WorldModel, WorldModelSpec
@@ -79,7 +80,7 @@ def max_abs_diff(a, b) -> float:
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0], formatter_class=HelpFormatter)
     parser.add_argument("--repeats", type=int, default=10, help="timed calls per schedule and workload")
     parser.add_argument("--batch", type=int, default=256)
     parser.add_argument("--horizon", type=int, default=5)

@@ -33,6 +33,7 @@ from rebrac_speed import cost_per_seed_update, random_dataset
 from timing import compiled_cost, time_epochs
 
 from algorithms import morebrac, rebrac
+from offrl.cli import HelpFormatter
 from offrl.config import load_config
 from offrl.datasets import load_arrays
 from offrl.envs import env_spec
@@ -101,7 +102,7 @@ def print_round_costs(config: morebrac.MoReBRACConfig, spec: WorldModelSpec, wm)
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser()
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0], formatter_class=HelpFormatter)
     parser.add_argument("--epochs", type=int, default=5)
     parser.add_argument("--rollouts", type=int, nargs="+", default=[10_000, 50_000])
     parser.add_argument("--scopes", nargs="+", default=["window", "last"], choices=["window", "last"])

@@ -24,6 +24,7 @@ from rebrac_speed import ACTION_DIM, OBS_DIM, random_dataset
 from timing import first_keys, warm_epoch
 
 from algorithms.rebrac import ActorCritic, ReBRACParams, make_epoch
+from offrl.cli import HelpFormatter
 
 
 def device_kernels(trace_dir: str) -> list[tuple[str, float]]:
@@ -68,7 +69,7 @@ def profile(name: str, ac: ActorCritic, seeds: int, updates: int, data, trace_di
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser()
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0], formatter_class=HelpFormatter)
     parser.add_argument("--seeds", type=int, nargs="+", default=[1, 10])
     parser.add_argument("--updates", type=int, default=200)
     parser.add_argument("--size", type=int, default=1_000_000)

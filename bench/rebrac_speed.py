@@ -31,6 +31,7 @@ import numpy as np
 from timing import compiled_cost, first_keys, time_epochs
 
 from algorithms.rebrac import ActorCritic, ReBRACConfig, ReBRACParams, make_algorithm, make_epoch
+from offrl.cli import HelpFormatter
 from offrl.datasets import Transitions
 from offrl.replay import sample_uniform
 from offrl.seeds import padded_rows, vmap_seeds
@@ -115,7 +116,7 @@ def cost_per_seed_update(ac: ActorCritic, seeds: int, data: Transitions) -> dict
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser()
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0], formatter_class=HelpFormatter)
     parser.add_argument("--seeds", type=int, nargs="+", default=[1, 10, 30, 100])
     parser.add_argument("--epochs", type=int, default=3)
     parser.add_argument("--updates", type=int, default=1000)

@@ -17,11 +17,12 @@ from rebrac_speed import ACTION_DIM, OBS_DIM, random_dataset
 from timing import first_keys, time_epochs
 
 from algorithms.rebrac import ActorCritic, ReBRACParams, make_epoch
+from offrl.cli import HelpFormatter
 from offrl.seeds import seed_placement
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser()
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0], formatter_class=HelpFormatter)
     parser.add_argument("--seeds_per_device", type=int, default=4)
     parser.add_argument("--devices", type=int, nargs="+", default=[1, 2, 4, 8])
     parser.add_argument("--epochs", type=int, default=3)

@@ -28,6 +28,7 @@ import jax.numpy as jnp
 import numpy as np
 from lstm_wavefront import ACTION_DIM, OBS_DIM, compile_timed, random_trajectories, time_runs
 
+from offrl.cli import HelpFormatter
 from world_model.dynamics import DeltaStats, init_dynamics
 from world_model.lstm import LSTM_SCHEDULES
 from world_model.model import WorldModelSpec
@@ -68,7 +69,7 @@ def compile_in_worker(schedule: str, batch: int, steps: int, cache: str) -> floa
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0], formatter_class=HelpFormatter)
     parser.add_argument("--schedules", nargs="+", default=list(LSTM_SCHEDULES), choices=LSTM_SCHEDULES)
     parser.add_argument("--batch", type=int, nargs="+", default=[256, 2048])
     parser.add_argument("--steps", type=int, default=20, help="training steps per timed call")

@@ -20,6 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from algorithms import morebrac, rebrac
+from offrl.cli import HelpFormatter
 from offrl.config import load_config
 from offrl.datasets import StateNormalizer
 from offrl.networks import actor_layers
@@ -40,7 +41,7 @@ def mlp_act(layers, obs):
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser()
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0], formatter_class=HelpFormatter)
     parser.add_argument("--actor", default="")
     parser.add_argument("--rollouts", type=int, default=20_000)
     parser.add_argument("--max_val_rows", type=int, default=50_000)

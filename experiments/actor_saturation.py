@@ -34,6 +34,7 @@ sys.path.insert(0, str(ROOT / "bench"))
 import yaml
 from corl_processes import write_stubs
 
+from offrl.cli import HelpFormatter
 from offrl.datasets import read_d4rl_file
 from offrl.envs import env_spec, make_env, normalized_score
 from offrl.policies import ProjectActor
@@ -98,7 +99,7 @@ _Env.get_normalized_score = lambda self, returns: np.asarray(returns)
 
 
 def parse_args(argv=None):
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0], formatter_class=HelpFormatter)
     parser.add_argument("--dataset_path", required=True, help="a D4RL-format hdf5 file")
     parser.add_argument("--config", required=True, help="the dataset's config (its rebrac section's BC coefficients)")
     parser.add_argument("--env", default="hopper", choices=["hopper", "halfcheetah", "walker2d"])

@@ -10,6 +10,7 @@ others). Anything else is a bug and keeps its traceback, and OFFRL_DEBUG=1 keeps
 from __future__ import annotations
 
 import argparse
+import copy
 import os
 import sys
 from collections.abc import Callable
@@ -19,6 +20,12 @@ DEBUG_VARIABLE = "OFFRL_DEBUG"
 
 class HelpFormatter(argparse.RawDescriptionHelpFormatter, argparse.ArgumentDefaultsHelpFormatter):
     """The module docstring as written, and every option's default in --help (unless its help names it)."""
+
+    def _format_action(self, action):
+        if action.help is None and action.option_strings and action.default is not None and action.default is not False:
+            action = copy.copy(action)
+            action.help = "default: %(default)s"
+        return super()._format_action(action)
 
     def _get_help_string(self, action):
         if action.default is None or action.default is False or "default" in (action.help or ""):

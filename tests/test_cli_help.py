@@ -53,3 +53,28 @@ def test_the_lab_command_lists_its_subcommands_and_algorithms(capsys):
         tables.main(["plan", "--help"])
     out = " ".join(capsys.readouterr().out.split())
     assert f"default: all of {' '.join(registry.NAMES)}" in out
+
+
+@pytest.mark.parametrize("argv, shown", [(["main", "--help"], "(default: docs/results)"),
+                                         (["plan", "--help"], "where the run folders go (default: runs)"),
+                                         (["sweep", "--help"], "digits after the point (default: 1)")])
+def test_the_lab_command_shows_its_defaults(argv, shown, capsys):
+    from experiments import tables
+
+    with pytest.raises(SystemExit):
+        tables.main(argv)
+    assert shown in " ".join(capsys.readouterr().out.split())
+
+
+def test_an_option_without_help_still_shows_its_default():
+    import argparse
+
+    from offrl.cli import HelpFormatter
+
+    parser = argparse.ArgumentParser(formatter_class=HelpFormatter)
+    parser.add_argument("--batch", type=int, default=1024)
+    parser.add_argument("--out", help="where")
+    parser.add_argument("--flag", action="store_true", help="a switch")
+    text = " ".join(parser.format_help().split())
+    assert "--batch BATCH default: 1024" in text and "--out OUT where -" in text + " -"
+    assert "(default: False)" not in text and "(default: None)" not in text
