@@ -98,7 +98,7 @@ def test_a_damaged_checkpoint_is_refused_naming_the_file(finished, tmp_path, how
     with pytest.raises(RunDirError, match=rf"{folder / 'checkpoint.msgpack'}: {message}"):
         read_checkpoint(folder / "checkpoint.msgpack")
     with pytest.raises(RunDirError, match=rf"{folder / 'checkpoint.msgpack'}: {message}"):
-        rebrac.main(["--resume", str(folder)])
+        load_config(rebrac.ReBRACConfig, "rebrac", ["--resume", str(folder)])  # at load: before data and compile
 
 
 def test_a_checkpoint_records_its_algorithm_and_a_checksum(finished):
