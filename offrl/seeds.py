@@ -4,14 +4,19 @@ On several devices (the GPUs of a host) the seed axis of the training state is s
 (`jax.sharding`) and the dataset is replicated; the jitted epoch is the same program, which XLA partitions so
 that each device runs its N / D seeds with no communication. Seed k's keys do not depend on the device count.
 
-Seed k is seed k whatever num_seeds is. Every program is vmapped over seeds (a single seed too: `vmap_seeds` has
-no unbatched shortcut), and no program runs a seed axis of length 1: XLA drops a batch dimension of size 1 and
-then orders some sums differently (on the CPU backend the gradient of a dense layer differs in the last bit), so a
-lone seed would drift from the same seed trained beside others. Programs with 2 or more seeds per device agree per
-seed bit for bit, so `SeedPlacement` pads each device's block to at least `MIN_SEEDS_PER_PROGRAM` rows with copies
-of its last seed: a single-seed run trains seed k and an identical copy of it and keeps one. The copy costs a
-second seed's compute (on a GPU little: one seed does not fill it). Checkpoints, metrics, evaluation and exported
-actors hold the real seeds only (`SeedPlacement.unpad`).
+Seed k draws the same keys whatever num_seeds is. Every program is vmapped over seeds (a single seed too:
+`vmap_seeds` has no unbatched shortcut), and no program runs a seed axis of length 1: XLA drops a batch dimension
+of size 1 and then orders some sums differently (on the CPU backend the gradient of a dense layer differs in the
+last bit), so a lone seed would drift from the same seed trained beside others. `SeedPlacement` therefore pads
+each device's block to at least `MIN_SEEDS_PER_PROGRAM` rows with copies of its last seed: a single-seed run
+trains seed k and an identical copy of it and keeps one. The copy costs a second seed's compute (on a GPU little:
+one seed does not fill it). Checkpoints, metrics, evaluation and exported actors hold the real seeds only
+(`SeedPlacement.unpad`).
+
+Bit-for-bit agreement across seed counts holds only in part. At 64-wide networks, 1 to 8 seeds train seed 0 to the
+same bits on the CPU. At 256 wide (batch 256), 1, 2 and 3 seeds agree, and so do 4 and 5, but 6 and 8 differ from
+them in the last bits: XLA's CPU dot picks its reduction order by the seed axis's length. Running the seeds as
+fixed-size blocks under `lax.map` restores equality at every count (checked on the CPU); it is not built yet.
 """
 
 from __future__ import annotations
