@@ -245,8 +245,8 @@ def make_morebrac(config: MoReBRACConfig, env: EnvSpec, thresholds: Thresholds, 
     r = ac.p
     settings = rollout_settings(p, thresholds, env)
     dynamics = dynamics or dynamics_spec(config.world_model, obs_dim, action_dim)
-    live = p.rollouts if p.rollout_start == "reset" else 0
-    ages = age_labels(settings.time_limit if p.rollout_start == "reset" else p.rollout_length)
+    live = settings.live_rollouts
+    ages = age_labels(settings.age_limit)
     policy = PolicyView(ac.actor.apply, jnp.asarray(normalizer.mean), jnp.asarray(normalizer.std))
     check_schedule_fits(config, p, name, r, ac.section)  # checked at load already; a caller may pass another p
     offline_epoch = make_epoch(ac, config.updates_per_epoch, config.scan_unroll)

@@ -90,7 +90,7 @@ def print_round_costs(config: morebrac.MoReBRACConfig, spec: WorldModelSpec, wm)
     for start in ("reset", "window"):
         q = dataclasses.replace(p, rollouts=COST_CANDIDATES, rollout_start=start)
         settings = morebrac.rollout_settings(q, thresholds, env)
-        live = Rollouts.fresh(spec.dynamics, COST_CANDIDATES if start == "reset" else 0)
+        live = Rollouts.fresh(spec.dynamics, settings.live_rollouts)
         round_ = jax.jit(lambda sim, traj, params, key, live, settings=settings: synthesize(
             sim, traj, policy, params, key, settings, live))
         costs[start] = compiled_cost(round_.lower(Simulator(spec, env, wm), traj, params, jax.random.PRNGKey(0), live))

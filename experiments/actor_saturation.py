@@ -162,15 +162,6 @@ def train_corl(args, out: Path) -> list[Path]:
     return actors
 
 
-def pre_tanh(actor: ProjectActor, obs: np.ndarray) -> np.ndarray:
-    h = (obs - actor.mean) / actor.std
-    for i, (kernel, bias) in enumerate(actor.layers):
-        h = h @ kernel + bias
-        if i < len(actor.layers) - 1:
-            h = np.maximum(h, 0.0)
-    return h
-
-
 def episode_score(actor: ProjectActor, args) -> float:
     spec, scores = env_spec(args.env), []
     env = make_env(spec)
@@ -187,7 +178,7 @@ def episode_score(actor: ProjectActor, args) -> float:
 def describe(path: Path, probes: np.ndarray, args) -> dict:
     with np.load(path) as data:
         actor = ProjectActor(dict(data))
-    z = pre_tanh(actor, probes)
+    z = actor.pre_tanh(probes)
     actions = np.tanh(z)
     saturated = float(np.mean(np.all(np.abs(actions) > SATURATED, axis=1)))
     spread = float(np.max(actions.std(axis=0)))

@@ -21,14 +21,18 @@ DEBUG_VARIABLE = "OFFRL_DEBUG"
 class HelpFormatter(argparse.RawDescriptionHelpFormatter, argparse.ArgumentDefaultsHelpFormatter):
     """The module docstring as written, and every option's default in --help (unless its help names it)."""
 
+    @staticmethod
+    def _has_default(action) -> bool:
+        return action.default is not None and action.default is not False  # no "(default: None)" on every flag
+
     def _format_action(self, action):
-        if action.help is None and action.option_strings and action.default is not None and action.default is not False:
+        if action.help is None and action.option_strings and self._has_default(action):
             action = copy.copy(action)
             action.help = "default: %(default)s"
         return super()._format_action(action)
 
     def _get_help_string(self, action):
-        if action.default is None or action.default is False or "default" in (action.help or ""):
+        if not self._has_default(action) or "default" in (action.help or ""):
             return action.help
         return super()._get_help_string(action)
 

@@ -488,7 +488,7 @@ def load_config(config_class: type[C], sections: str | tuple[str, ...] | None = 
         from offrl.sweep import check_sweep  # here: offrl.sweep reads this module
 
         check_sweep(config)  # every setting of the grid validated as a plain config with its values
-    if starts_run and config_class.algorithm:  # refused now, not after the data are read or stage 1 has trained
+    if starts_run and config_class.algorithm:  # before any data are read or stage 1 trains
         folder = resume or config.output_dir
         reason = run_dir.unwritable(Path(folder))
         if reason:

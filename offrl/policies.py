@@ -53,13 +53,17 @@ class ProjectActor:
         self.obs_dim = self.mean.shape[0]
         self.action_dim = self.layers[-1][0].shape[1]
 
-    def __call__(self, obs: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    def pre_tanh(self, obs: np.ndarray) -> np.ndarray:
+        """The MLP's output before the tanh (works on a batch of observations too)."""
         h = (obs - self.mean) / self.std
         for i, (kernel, bias) in enumerate(self.layers):
             h = h @ kernel + bias
             if i < len(self.layers) - 1:
                 h = np.maximum(h, 0.0)
-        return np.tanh(h).astype(np.float32)
+        return h
+
+    def __call__(self, obs: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        return np.tanh(self.pre_tanh(obs)).astype(np.float32)
 
 
 def load_policy(policy: str, obs_dim: int, action_dim: int):

@@ -307,5 +307,5 @@ def check_resumable(folder: Path, algorithm: str, sections: tuple[str, ...] | No
         raise RunDirError(f"--resume {folder}: the folder holds a run of another algorithm (its config.yaml has the "
                           f"sections {sorted(folder_sections(folder))}, and this script, {algorithm}, reads "
                           f"{sorted(sections)}); resume it with the script that wrote it")
-    if (folder / "checkpoint.msgpack").exists():  # a damaged one is named now, not after the data and the compile
+    if (folder / "checkpoint.msgpack").exists():  # a damaged checkpoint fails before the data and the compile
         read_checkpoint(folder / "checkpoint.msgpack")

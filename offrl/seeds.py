@@ -16,7 +16,7 @@ one seed does not fill it). Checkpoints, metrics, evaluation and exported actors
 Bit-for-bit agreement across seed counts holds only in part. At 64-wide networks, 1-6 and 8 seeds train seed 0 to the
 same bits on the CPU. At 256 wide (batch 256), 1, 2 and 3 seeds agree, and so do 4 and 5, but 6 and 8 differ from
 them in the last bits: XLA's CPU dot picks its reduction order by the seed axis's length. Running the seeds as
-fixed-size blocks under `lax.map` restores equality at every count (checked on the CPU); it is not built yet.
+fixed-size blocks under `lax.map` gives equality at every count on the CPU; the programs here do not do that.
 """
 
 from __future__ import annotations

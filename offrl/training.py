@@ -136,7 +136,7 @@ def train(config: TrainConfig, algorithm: Algorithm, dataset: Dataset, normalize
     what = "seeds" if sweep is None else "members (settings x seeds)"
     placement = seed_placement(rows, config.num_devices, rows="num_seeds" if sweep is None else
                                "the sweep's members (settings x num_seeds)")
-    run = RunDir.create(config, algorithm.name)  # after what can refuse the devices: no folder for a refused run
+    run = RunDir.create(config, algorithm.name)  # after the placement, so a run it refuses leaves no folder
     if placement.num_devices > 1:
         print(f"{rows} {what} on {placement.num_devices} devices, {rows // placement.num_devices} per device")
     if sweep is None:

@@ -93,6 +93,16 @@ class RolloutSettings:
         if self.start not in ROLLOUT_STARTS:
             raise ValueError(f"rollout start must be one of {ROLLOUT_STARTS}, got {self.start!r}")
 
+    @property
+    def age_limit(self) -> int:
+        """The most steps a rollout takes: the time limit from a reset, the round's H steps from a window."""
+        return self.time_limit if self.start == "reset" else self.horizon
+
+    @property
+    def live_rollouts(self) -> int:
+        """How many rollouts are carried from round to round (`Rollouts.fresh`): all B from resets, none else."""
+        return self.num_rollouts if self.start == "reset" else 0
+
 
 @flax.struct.dataclass
 class Simulator:
@@ -229,7 +239,7 @@ def synthesize(sim: Simulator, traj: Trajectories, policy: PolicyView, policy_pa
     num_rollouts, horizon, noise = settings.num_rollouts, settings.horizon, settings.noise
     thresholds, switches = settings.thresholds, settings.switches
     from_resets = settings.start == "reset"
-    limit = settings.time_limit if from_resets else horizon
+    limit = settings.age_limit
     n = spec.dynamics.history
 
     def act(state_wm, key):
