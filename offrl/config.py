@@ -60,6 +60,7 @@ def _escaped_field_help(self):
 pyrallis.wrappers.field_wrapper.FieldWrapper.help = property(_escaped_field_help, _field_help.fset)
 
 WANDB_MODES = ("online", "offline", "disabled")
+SEED_LOOP_MODES = ("auto", "on", "off")
 # What `--resume DIR` may change: how long the run goes on and how it is run or logged, not what it trains.
 RESUME_OVERRIDES = ("num_epochs", "time_limit_minutes", "eval_every", "num_devices", "scan_unroll", "wandb_mode",
                     "wandb_project", "world_model.cache_dir", "world_model.lstm_schedule")
@@ -75,6 +76,9 @@ class TrainConfig:
     seed: int = 0  # seeds seed, seed + 1, ..., seed + num_seeds - 1 are trained
     num_seeds: int = 1  # independent seeds trained together in one vmapped program
     num_devices: int = 0  # devices the seeds are split over (0: the most that split num_seeds evenly)
+    # seeds one after another (lax.map), so seed k's bits do not depend on num_seeds (offrl/seeds.py), or vmapped
+    # together; auto: the loop on one CPU device, vmap on GPUs
+    seed_loop: str = "auto"
     num_epochs: int = 1000
     updates_per_epoch: int = 1000  # gradient updates inside one jitted epoch
     scan_unroll: int = 1  # unroll factor of the update scan: a speed knob, the updates are the same
@@ -111,6 +115,7 @@ class TrainConfig:
         if not (math.isfinite(self.time_limit_minutes) and self.time_limit_minutes >= 0):
             raise FieldError("time_limit_minutes", f"must be 0 (no limit) or more, got {self.time_limit_minutes!r}")
         one_of(self, "wandb_mode", WANDB_MODES)
+        one_of(self, "seed_loop", SEED_LOOP_MODES)
         if any(sep and sep in self.run_name for sep in ("/", "\\", os.sep, os.altsep)) or self.run_name in (".", ".."):
             raise FieldError("run_name", f"must be a folder name without path separators (the folder is made in "
                                          f"output_dir), got {self.run_name!r}")

@@ -15,19 +15,19 @@ import numpy as np
 
 from offrl.datasets import StateNormalizer
 from offrl.envs import EnvSpec, make_env, normalized_score
-from offrl.seeds import padded_rows, vmap_seeds
+from offrl.seeds import jit_seeds, padded_rows
 
 
 class Evaluator:
     def __init__(self, spec: EnvSpec, act: Callable, normalizer: StateNormalizer, num_seeds: int,
-                 episodes: int, eval_seed: int = 0):
-        """`act(policy_params, normalised_obs [E, obs_dim]) -> actions [E, action_dim]` for one seed."""
+                 episodes: int, eval_seed: int = 0, seed_loop: bool = False):
+        """`act(policy_params, normalised_obs [E, obs_dim]) -> actions [E, action_dim]` for one seed; `seed_loop`
+        as the training programs run the seeds (offrl/seeds.py)."""
         self.spec, self.num_seeds, self.episodes, self.eval_seed = spec, num_seeds, episodes, eval_seed
         self.envs = [make_env(spec) for _ in range(num_seeds * episodes)]
         mean, std = jnp.asarray(normalizer.mean), jnp.asarray(normalizer.std)
-        self._act = jax.jit(vmap_seeds(lambda params, obs: act(params, (obs - mean) / std)))
-        # Acting runs at least MIN_SEEDS_PER_PROGRAM seeds (copies of the last one added): a seed acts as it does
-        # beside others (offrl/seeds.py).
+        self._act = jit_seeds(lambda params, obs: act(params, (obs - mean) / std), loop=seed_loop)
+        # Acting runs the padded seed axis as training does, so a seed acts as it does beside any others.
         self._rows = padded_rows(num_seeds)
         self._real_rows = np.arange(num_seeds)
 

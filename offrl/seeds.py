@@ -4,19 +4,14 @@ On several devices (the GPUs of a host) the seed axis of the training state is s
 (`jax.sharding`) and the dataset is replicated; the jitted epoch is the same program, which XLA partitions so
 that each device runs its N / D seeds with no communication. Seed k's keys do not depend on the device count.
 
-Seed k draws the same keys whatever num_seeds is. Every program is vmapped over seeds (a single seed too:
-`vmap_seeds` has no unbatched shortcut), and no program runs a seed axis of length 1: XLA drops a batch dimension
-of size 1 and then orders some sums differently (on the CPU backend the gradient of a dense layer differs in the
-last bit), so a lone seed would drift from the same seed trained beside others. `SeedPlacement` therefore pads
-each device's block to at least `MIN_SEEDS_PER_PROGRAM` rows with copies of its last seed: a single-seed run
-trains seed k and an identical copy of it and keeps one. The copy costs a second seed's compute (on a GPU little:
-one seed does not fill it). Checkpoints, metrics, evaluation and exported actors hold the real seeds only
-(`SeedPlacement.unpad`).
-
-Bit-for-bit agreement across seed counts holds only in part. At 64-wide networks, 1-6 and 8 seeds train seed 0 to the
-same bits on the CPU. At 256 wide (batch 256), 1, 2 and 3 seeds agree, and so do 4 and 5, but 6 and 8 differ from
-them in the last bits: XLA's CPU dot picks its reduction order by the seed axis's length. Running the seeds as
-fixed-size blocks under `lax.map` gives equality at every count on the CPU; the programs here do not do that.
+Seed k draws the same keys whatever num_seeds is, and on a CPU it trains to the same bits. XLA picks a dot's
+reduction order by shape, the seed axis's length among them, so a vmapped seed rounds differently beside 3 seeds
+than beside 7. With `seed_loop` on (auto: on one CPU device) the programs run the seeds one after another under
+`lax.map`, whose body has one shape at every count, at about a vmap's cost on a CPU. The axis is padded to at least
+MIN_SEEDS_PER_PROGRAM rows with copies of its last seed, because XLA inlines a loop (or drops a batch axis) of one,
+which rounds differently again. A GPU's throughput comes from many seeds in one kernel, so there, and on several
+devices, the seeds are vmapped and agree across counts only to rounding. Checkpoints, metrics, evaluation and
+exported actors hold the real seeds only (`SeedPlacement.unpad`).
 """
 
 from __future__ import annotations
@@ -31,7 +26,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from offrl.config import ConfigError
 
-MIN_SEEDS_PER_PROGRAM = 2
+MIN_SEEDS_PER_PROGRAM = 2  # never a seed axis of length 1
 
 
 def keys_of_seeds(seed: int, num_seeds: int) -> jax.Array:
@@ -47,9 +42,39 @@ def seed_keys(config) -> jax.Array:
 
 def vmap_seeds(fn: Callable, in_axes: tuple | int = 0) -> Callable:
     """`jax.vmap(fn, in_axes)` over the seed axis, for any number of seeds: one seed is a batch of one, never the
-    unbatched function (which rounds differently). Give it at least MIN_SEEDS_PER_PROGRAM seeds per device
-    (`SeedPlacement.pad`, `padded_rows`) for results that do not depend on the number of seeds."""
+    unbatched function (which rounds differently)."""
     return jax.vmap(fn, in_axes=in_axes)
+
+
+def jit_seeds(fn: Callable, in_axes: tuple | int = 0, loop: bool = False, donate_argnums: int | tuple = ()) -> Callable:
+    """`fn` jitted over the seed axis (first wherever it is mapped; `in_axes` as `jax.vmap` reads it): vmapped, or
+    with `loop` as `lax.map`, one seed after another, whose body has one shape at every seed count. Give it at least
+    MIN_SEEDS_PER_PROGRAM seeds (`padded_rows`): XLA inlines a loop it knows runs once."""
+    if not loop:
+        return jax.jit(vmap_seeds(fn, in_axes), donate_argnums=donate_argnums)
+    axes = in_axes if isinstance(in_axes, tuple) else None
+
+    def looped(*args):
+        mapped = [i for i in range(len(args)) if axes is None or axes[i] is not None]
+        if axes is not None and any(axes[i] != 0 for i in mapped):
+            raise ValueError("a seed loop needs the seed axis first (in_axes 0 or None)")
+
+        def one_seed(seed_args):
+            full = list(args)
+            for i, arg in zip(mapped, seed_args):
+                full[i] = arg
+            return fn(*full)
+
+        return jax.lax.map(one_seed, [args[i] for i in mapped])
+
+    return jax.jit(looped, donate_argnums=donate_argnums)
+
+
+def use_seed_loop(mode: str, num_devices: int = 1, platform: str | None = None) -> bool:
+    """Whether the programs loop over seeds for a `seed_loop` mode: `auto` does on one CPU device; several devices
+    always vmap."""
+    platform = jax.default_backend() if platform is None else platform
+    return (mode == "on" or (mode == "auto" and platform == "cpu")) and num_devices == 1
 
 
 def padded_rows(num_seeds: int, num_devices: int = 1) -> np.ndarray:
@@ -71,6 +96,7 @@ class SeedPlacement(NamedTuple):
 
     mesh: Mesh | None = None
     num_seeds: int = 1
+    loop: bool = False  # seeds one after another (jit_seeds), else vmapped together
 
     @property
     def num_devices(self) -> int:
@@ -86,6 +112,10 @@ class SeedPlacement(NamedTuple):
         """The row of the padded axis that holds each real seed."""
         rows = self.rows
         return np.array([int(np.flatnonzero(rows == k)[0]) for k in range(self.num_seeds)])
+
+    def jit(self, fn: Callable, in_axes: tuple | int = 0, donate_argnums: int | tuple = ()) -> Callable:
+        """`fn` jitted over the padded seed axis, looped or vmapped as this placement runs seeds."""
+        return jit_seeds(fn, in_axes, self.loop, donate_argnums)
 
     @property
     def padded(self) -> bool:
@@ -113,9 +143,9 @@ class SeedPlacement(NamedTuple):
 
 
 def seed_placement(num_seeds: int, num_devices: int = 0, devices: list | None = None,
-                   rows: str = "num_seeds") -> SeedPlacement:
+                   rows: str = "num_seeds", seed_loop: str = "off") -> SeedPlacement:
     """`num_devices` devices (0: the most of the available ones that split `num_seeds` evenly); `rows` names the
-    row count in errors (a sweep's members: settings x num_seeds)."""
+    row count in errors (a sweep's members: settings x num_seeds); `seed_loop` as `use_seed_loop` reads it."""
     devices = jax.devices() if devices is None else devices
     if num_devices < 0 or num_devices > len(devices):
         raise ConfigError(f"num_devices is {num_devices}, but {len(devices)} {devices[0].platform} device(s) are "
@@ -127,6 +157,7 @@ def seed_placement(num_seeds: int, num_devices: int = 0, devices: list | None = 
         raise ConfigError(f"{rows} ({num_seeds}) must be a multiple of num_devices ({num_devices}): each device "
                           f"trains {rows} / num_devices seeds; change one of them (num_devices 0 picks "
                           f"{automatic} here)")
+    loop = use_seed_loop(seed_loop, num_devices, devices[0].platform)
     if num_devices == 1:
-        return SeedPlacement(None, num_seeds)
-    return SeedPlacement(Mesh(np.array(devices[:num_devices]), ("seeds",)), num_seeds)
+        return SeedPlacement(None, num_seeds, loop)
+    return SeedPlacement(Mesh(np.array(devices[:num_devices]), ("seeds",)), num_seeds, loop)

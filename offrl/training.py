@@ -3,8 +3,9 @@
 An algorithm gives pure per-seed functions (`init(key)`, `epoch(state, data)`); this module vmaps them over seeds
 (the dataset is an unbatched argument, shared by all seeds), jits one whole epoch, and around it does what happens
 between epochs on the host: NaN checks, logging, evaluation, checkpoints, resuming, the time limit and the final
-outputs. The programs run the seed axis padded to at least two seeds per device (`offrl.seeds.SeedPlacement`), so
-seed k trains to the same bits whatever num_seeds is; everything the loop keeps or shows is of the real seeds.
+outputs. The programs run the seed axis padded to at least two rows and, on a CPU, one seed after another
+(`offrl.seeds.SeedPlacement`), so seed k trains to the same bits whatever num_seeds is; everything the loop keeps or
+shows is of the real seeds.
 
 Time limit (`time_limit_minutes`): the run stops at the end of the first epoch that ends past the limit, counted by
 `clock` from the start of `train` in this process (so compiling the first epoch counts, and a resumed run's limit
@@ -31,7 +32,7 @@ from offrl.evaluation import Evaluator
 from offrl.networks import export_actor
 from offrl.plotting import plot_learning_curve
 from offrl.run_dir import RunDir, RunDirError, read_checkpoint
-from offrl.seeds import seed_keys, seed_placement, vmap_seeds
+from offrl.seeds import SeedPlacement, seed_keys, seed_placement
 from offrl.sweep import Sweep, member_keys, setting_config, setting_folder, write_sweep_json
 from offrl.sweep import label as sweep_label
 
@@ -88,18 +89,19 @@ class Output(NamedTuple):
         self.run.log(self.record(record))
 
 
-def programs(algorithm: Algorithm, sweep: Sweep | None, values: Any) -> tuple[Callable, dict[bool, Callable]]:
+def programs(algorithm: Algorithm, sweep: Sweep | None, values: Any,
+             placement: SeedPlacement) -> tuple[Callable, dict[bool, Callable]]:
     """(init(keys) -> state, {warm-up?: epoch(state, data) -> (state, metrics)}), jitted and vmapped over the
     padded rows. A plain run's hyperparameters are the constants `algorithm` closes over; a sweep's members rebuild
     their algorithm from their row of `values` (traced: offrl/sweep.py)."""
     phases = [False] + ([True] if algorithm.warmup_epochs else [])
     pick = lambda algo, warm: algo.warmup_epoch if warm else algo.epoch
     if sweep is None:
-        return jax.jit(vmap_seeds(algorithm.init)), {
-            warm: jax.jit(vmap_seeds(pick(algorithm, warm), in_axes=(0, None)), donate_argnums=0) for warm in phases}
-    init = jax.jit(vmap_seeds(lambda key, v: sweep.build(v).init(key)))
-    epochs = {warm: jax.jit(vmap_seeds(lambda state, v, data, warm=warm: pick(sweep.build(v), warm)(state, data),
-                                       in_axes=(0, 0, None)), donate_argnums=0) for warm in phases}
+        return placement.jit(algorithm.init), {
+            warm: placement.jit(pick(algorithm, warm), in_axes=(0, None), donate_argnums=0) for warm in phases}
+    init = placement.jit(lambda key, v: sweep.build(v).init(key))
+    epochs = {warm: placement.jit(lambda state, v, data, warm=warm: pick(sweep.build(v), warm)(state, data),
+                                  in_axes=(0, 0, None), donate_argnums=0) for warm in phases}
     return (lambda keys: init(keys, values)), {
         warm: (lambda state, data, fn=fn: fn(state, values, data)) for warm, fn in epochs.items()}
 
@@ -135,7 +137,7 @@ def train(config: TrainConfig, algorithm: Algorithm, dataset: Dataset, normalize
     rows = config.num_seeds if sweep is None else len(sweep.settings) * config.num_seeds
     what = "seeds" if sweep is None else "members (settings x seeds)"
     placement = seed_placement(rows, config.num_devices, rows="num_seeds" if sweep is None else
-                               "the sweep's members (settings x num_seeds)")
+                               "the sweep's members (settings x num_seeds)", seed_loop=config.seed_loop)
     run = RunDir.create(config, algorithm.name)  # after the placement, so a run it refuses leaves no folder
     if placement.num_devices > 1:
         print(f"{rows} {what} on {placement.num_devices} devices, {rows // placement.num_devices} per device")
@@ -147,7 +149,7 @@ def train(config: TrainConfig, algorithm: Algorithm, dataset: Dataset, normalize
         finals = sweep_outputs(config, run, algorithm.name, sweep)
         logs = [Output(run, slice(None)), *finals]
     data = placement.replicated(data)
-    init, epoch_fns = programs(algorithm, sweep, values)
+    init, epoch_fns = programs(algorithm, sweep, values, placement)
     # The programs run the padded seed axis (offrl/seeds.py: never a batch of one); the rest of the loop sees the
     # real seeds only (`placement.unpad`).
     state = init(placement.seeds(placement.pad(keys)))
@@ -172,7 +174,8 @@ def train(config: TrainConfig, algorithm: Algorithm, dataset: Dataset, normalize
         for i, out in enumerate(finals):
             extra = {**(extra_outputs or {}), **(sweep.extras[i] if sweep.extras else {})}
             (out.run.path / "extra.json").write_text(json.dumps(extra, indent=2))
-    evaluator = Evaluator(dataset.spec, algorithm.act, normalizer, rows, config.eval_episodes, config.eval_seed)
+    evaluator = Evaluator(dataset.spec, algorithm.act, normalizer, rows, config.eval_episodes, config.eval_seed,
+                          placement.loop)
     scores, epoch, stopped = None, start, False
     bar = tqdm(range(start + 1, config.num_epochs + 1), initial=start, total=config.num_epochs,
                desc=f"{algorithm.name} {dataset_label(config)}")

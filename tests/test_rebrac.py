@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from algorithms.rebrac import ActorCritic, ReBRACConfig, ReBRACParams, make_algorithm, make_epoch
-from offrl.seeds import seed_keys
+from offrl.seeds import jit_seeds, padded_rows, seed_keys
 from tests.reference import np_actor, np_critics, random_transitions, tree_equal, with_moved_targets
 
 OBS, ACT = 3, 2
@@ -133,3 +133,23 @@ def test_vmapped_seed_equals_single_run():
     jax.tree.map(lambda v, s: np.testing.assert_allclose(v[1], s[0], rtol=2e-5, atol=1e-6), vmapped, single)
     # and the seeds really differ from each other
     assert not np.allclose(vmapped[1]["critic_loss"][0], vmapped[1]["critic_loss"][1])
+
+
+def test_seed_trains_to_same_bits_at_every_seed_count(loop=True):
+    """Seed 0 and seed 2 after two epochs, bit for bit, whether 1, 2, 3, 4, 5 or 8 seeds train together. With the
+    seeds vmapped instead (loop=False) XLA's CPU dot rounds by the seed axis's length: seed 0 differs at 4 seeds."""
+    params = ReBRACParams(hidden_dim=16, num_layers=2, batch_size=32)
+    config = ReBRACConfig(seed=0, num_seeds=8, updates_per_epoch=2, rebrac=params)
+    algo = make_algorithm(config, 11, 3)
+    data = jax.device_put(random_transitions(256, 11, 3, 5))
+    init, epoch = jit_seeds(algo.init, loop=loop), jit_seeds(algo.epoch, in_axes=(0, None), loop=loop)
+    keys = seed_keys(config)
+    seen = {}
+    for num_seeds in (1, 2, 3, 4, 5, 8):
+        state = init(keys[padded_rows(num_seeds)])
+        state, info = epoch(*epoch(state, data)[:1], data)
+        for seed in (0, 2)[:1 + (num_seeds > 2)]:
+            got = jax.tree.map(lambda x, k=seed: np.asarray(x[k]), (state, info))
+            if seed in seen:
+                assert tree_equal(got, seen[seed]), f"seed {seed} at {num_seeds} seeds differs from fewer seeds"
+            seen[seed] = got

@@ -86,3 +86,7 @@ def test_placement_choice_and_errors():
     with pytest.raises(ValueError, match="1 cpu device"):
         seed_placement(4, 2)
     assert seed_placement(1, 0).num_devices == 1
+    # The seed loop (offrl/seeds.py): auto loops on one CPU device only; several devices vmap their share.
+    assert seed_placement(3, 1, devices[:1], seed_loop="auto").loop == (devices[0].platform == "cpu")
+    assert seed_placement(4, 2, devices, seed_loop="on").loop is False
+    assert seed_placement(3, 1, devices[:1], seed_loop="off").loop is False

@@ -17,7 +17,7 @@ from offrl.config import ConfigError, load_config
 from offrl.datasets import StateNormalizer, Transitions, load_arrays
 from offrl.envs import env_spec
 from offrl.run_dir import RunDirError
-from offrl.seeds import seed_keys
+from offrl.seeds import seed_keys, seed_placement
 from offrl.sweep import float_sweep, member_arrays, member_keys, settings, with_values
 from tests.reference import interrupt_at_evaluation
 from world_model.dynamics import DeltaStats, init_dynamics
@@ -350,7 +350,7 @@ def test_a_morebrac_member_synthesises_and_trains_as_a_plain_run_of_its_setting(
     data = morebrac.MoReBRACData(dataset.transitions, traj, Simulator(spec, env, wm))
 
     def one_epoch(algorithm, sweep, keys, values):
-        init, epochs = programs(algorithm, sweep, values)
+        init, epochs = programs(algorithm, sweep, values, seed_placement(len(keys), 1, seed_loop="auto"))
         state, _ = epochs[False](init(keys), data)
         return jax.device_get(state)
 

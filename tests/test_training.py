@@ -157,15 +157,20 @@ def test_time_limit_stops_the_run_and_resume_continues_it(tmp_path, hopper_rando
     assert cell.updates == 24 and not cell.stopped_at_time_limit
 
 
-def test_a_single_seed_run_trains_what_that_seed_trains_beside_others(tmp_path, hopper_random_file, full):
-    """`--num_seeds 1 --seed 1` is seed 1 of `--num_seeds 2 --seed 0`, bit for bit: actors and scores. (A lone seed
-    used to run unbatched, and XLA rounds a batch of one differently: the two drifted apart over training.) The pair
-    is the shared uninterrupted run: TINY's defaults are `--num_seeds 2 --seed 0`."""
+def test_a_seed_trains_the_same_bits_alone_and_beside_others(tmp_path, hopper_random_file, full):
+    """`--num_seeds 1 --seed 1` and seed 1 of `--num_seeds 5` are seed 1 of `--num_seeds 2 --seed 0`, bit for bit:
+    actors and scores. (A lone seed used to run unbatched, and XLA rounds a batch of one differently; vmapped beside
+    4 others, `--seed_loop off`, seed 1's actor differs in the last bits here.) The pair is the shared uninterrupted
+    run: TINY's defaults are `--num_seeds 2 --seed 0`."""
     pair, pair_folder = full
     alone = run(tmp_path, hopper_random_file, "alone", "--num_seeds", "1", "--seed", "1")
+    five = run(tmp_path, hopper_random_file, "five", "--num_seeds", "5")
     assert alone["seeds"] == [1]
-    a, b = np.load(pair_folder / "actor_seed1.npz"), np.load(tmp_path / "alone" / "actor_seed1.npz")
-    assert sorted(a) == sorted(b)
-    for key in a:
-        np.testing.assert_array_equal(a[key], b[key], err_msg=key)
+    a = np.load(pair_folder / "actor_seed1.npz")
+    for other in ("alone", "five"):
+        b = np.load(tmp_path / other / "actor_seed1.npz")
+        assert sorted(a) == sorted(b)
+        for key in a:
+            np.testing.assert_array_equal(a[key], b[key], err_msg=f"{other} {key}")
     assert alone["normalized_score"]["per_seed"] == pair["normalized_score"]["per_seed"][1:]
+    assert five["normalized_score"]["per_seed"][:2] == pair["normalized_score"]["per_seed"]
