@@ -85,6 +85,7 @@ class MoReBRACParams:
     K_pen: float = 1.0  # K: penalty strength
     perturbations: int = 10
     perturbation_sigma: float = 0.01
+    perturbation_batch: int = 5  # perturbations computed at once (0: all): a memory knob, the statistic is the same
     mc_passes: int = 3
     calibration_windows: int = 10_000
     use_vae: bool = True
@@ -108,7 +109,7 @@ class MoReBRACParams:
         for name in ("synth_every", "rollouts", "rollout_length", "synthetic_capacity", "salient_capacity",
                      "perturbations", "mc_passes", "calibration_windows"):
             at_least(self, name, 1)
-        for name in ("warmup_updates", "exploration_noise", "K_pen", "perturbation_sigma"):
+        for name in ("warmup_updates", "exploration_noise", "K_pen", "perturbation_sigma", "perturbation_batch"):
             at_least(self, name, 0)
         in_range(self, "salient_quantile", 0, 0.5, low_open=True)
         for name in ("offline_fraction", "synthetic_fraction", "salient_fraction"):
@@ -124,7 +125,8 @@ THRESHOLD_FIELDS = ("E_t", "E_max", "S_t", "D_t", "l_p")
 @dataclass
 class MoReBRACConfig(TrainConfig):
     algorithm: ClassVar[str] = "morebrac"  # what its run folders hold (run.json)
-    resume_overrides: ClassVar[tuple[str, ...]] = ("rebrac.fused_critic",)  # kernels, not what is trained
+    # kernels and memory, not what is trained
+    resume_overrides: ClassVar[tuple[str, ...]] = ("rebrac.fused_critic", "morebrac.perturbation_batch")
     # What a sweep may vary (offrl/sweep.py): ReBRAC's floats, the vetting's numbers, and the thresholds, which
     # each setting calibrates on the real data and its members read as arrays (`member_sweep`).
     sweepable: ClassVar[tuple[str, ...]] = REBRAC_SWEEPABLE + tuple(f"morebrac.{name}" for name in (
@@ -221,7 +223,8 @@ def vetting_switches(p: MoReBRACParams, every_check: bool = False) -> VettingSwi
     on = lambda flag: every_check or flag
     return VettingSwitches(on(p.use_vae), on(p.use_sensitivity), on(p.use_mc_dropout),
                            on(p.use_vae and p.use_reward_penalty), p.perturbations, p.perturbation_sigma,
-                           p.mc_passes, p.K_pen, p.sensitivity_statistic, p.sensitivity_scope)
+                           p.mc_passes, p.K_pen, p.sensitivity_statistic, p.sensitivity_scope,
+                           p.perturbation_batch)
 
 
 def rollout_settings(p: MoReBRACParams, thresholds: Thresholds, env: EnvSpec) -> RolloutSettings:

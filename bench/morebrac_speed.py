@@ -3,6 +3,7 @@
     python bench/morebrac_speed.py --config configs/hopper_medium.yaml --dataset_path data/hopper_medium.hdf5 \
         [--epochs 5] [--rollouts 10000 50000] [any morebrac.py override, e.g. --num_seeds 3]
     python bench/morebrac_speed.py --cost --env hopper [overrides]    # XLA's FLOP counts, no data, no timing
+    python bench/morebrac_speed.py --memory 0 5 2 --env hopper        # a synthesis round's memory per seed
 
 The world model comes from the config's `world_model` section (trained first if it is not cached). Both
 algorithms run `--epochs` timed jitted epochs after one warm-up epoch that compiles, with the same seeds,
@@ -20,6 +21,10 @@ candidate, per update, and a hybrid epoch's synthesis (rollouts x rollout_length
 updates) as a multiple of its updates. The encoder has no loops, so the count covers every cell. It then counts one
 synthesis round with reset starts against one with window starts (the restarts' gathers and actor passes are
 what reset starts add).
+
+`--memory` compiles one seed's synthesis round at the config's sizes for each perturbation batch and prints
+XLA's temporary buffer size (`memory_analysis()` of the backend it runs on): what each seed adds to a hybrid
+epoch's memory, and so how many seeds fit on a card.
 """
 
 import argparse
@@ -101,6 +106,32 @@ def print_round_costs(config: morebrac.MoReBRACConfig, spec: WorldModelSpec, wm)
           f"{costs['reset']['bytes accessed'] / costs['window']['bytes accessed']:.4f}x the bytes")
 
 
+def print_round_memory(config: morebrac.MoReBRACConfig, batches: list[int]) -> None:
+    """XLA's temporary memory of one seed's synthesis round (the configured rollouts and starts) for each
+    perturbation batch: the buffers a hybrid epoch holds per seed on top of its training state."""
+    env, p, cfg = env_spec(config.env), config.morebrac, config.world_model
+    spec = WorldModelSpec(dynamics_spec(cfg, env.obs_dim, env.action_dim), cfg.vae_hidden)
+    sim = Simulator(spec, env, initial_world_model(spec))
+    rng, rows = np.random.default_rng(0), 2 * p.rollouts
+    arrays = {"observations": rng.standard_normal((rows, env.obs_dim)),
+              "actions": rng.uniform(-1, 1, (rows, env.action_dim)), "rewards": rng.standard_normal(rows),
+              "terminals": np.zeros(rows), "timeouts": np.arange(rows) % 100 == 99}
+    traj = make_trajectories(trajectory_arrays(arrays), np.zeros(env.obs_dim), np.ones(env.obs_dim))
+    ac = rebrac.ActorCritic.create(config.rebrac, env.action_dim)
+    params = ac.init(jax.random.PRNGKey(0), env.obs_dim, env.action_dim).actor.params
+    policy = PolicyView(ac.actor.apply, jnp.zeros(env.obs_dim), jnp.ones(env.obs_dim))
+    thresholds = Thresholds(*(jnp.float32(x) for x in (1.0, 2.0, 1.0, 1.0, 0.5)))
+    print(f"| perturbation_batch | GiB per seed ({p.rollouts} {p.rollout_start} rollouts, {p.perturbations} "
+          f"perturbations, scope {p.sensitivity_scope}) |\n|---|---|")
+    for batch in batches:
+        settings = morebrac.rollout_settings(dataclasses.replace(p, perturbation_batch=batch), thresholds, env)
+        live = Rollouts.fresh(spec.dynamics, settings.live_rollouts)
+        round_ = jax.jit(lambda sim, traj, params, key, live, settings=settings: synthesize(
+            sim, traj, policy, params, key, settings, live))
+        memory = round_.lower(sim, traj, params, jax.random.PRNGKey(0), live).compile().memory_analysis()
+        print(f"| {batch} | {memory.temp_size_in_bytes / 2**30:.2f} |", flush=True)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0], formatter_class=HelpFormatter)
     parser.add_argument("--epochs", type=int, default=5)
@@ -109,10 +140,15 @@ def main() -> None:
     parser.add_argument("--starts", nargs="+", default=["reset", "window"], choices=["reset", "window"],
                         help="the rollout starts whose hybrid epochs are timed")
     parser.add_argument("--cost", action="store_true", help="print XLA's FLOP counts instead of timing")
+    parser.add_argument("--memory", type=int, nargs="+", metavar="BATCH",
+                        help="print a synthesis round's temporary memory per seed at these perturbation batches "
+                             "instead of timing (0: all perturbations at once)")
     args, rest = parser.parse_known_args()
     config = load_config(morebrac.MoReBRACConfig, ("rebrac", "morebrac", "world_model"), rest, starts_run=False)
     if args.cost:
         return print_costs(config, args.scopes)
+    if args.memory:
+        return print_round_memory(config, args.memory)
     loaded = load_arrays(config.dataset, config.dataset_path, config.env)
     wm, wm_spec, _report, _ = world_model_for(config, config.world_model, loaded=loaded)
     dataset, normalizer, offline = load_training_data(config, loaded)

@@ -276,6 +276,19 @@ def test_sensitivity_scopes_differ_only_in_what_they_perturb(world):
     assert 0.5 < np.median(w) / np.median(last) < 2.0
 
 
+@pytest.mark.parametrize("scope", ["window", "last"])
+def test_perturbations_in_batches_give_the_statistic_of_all_at_once(world, scope):
+    """`perturbation_batch` only splits the K perturbations into sequential groups (3 of 10 leaves a remainder):
+    the same noise, the same statistic up to float rounding."""
+    _, wm, spec, _, _, _ = world
+    windows = real_windows(world)
+    stat = lambda batch: window_sensitivity(spec, wm, windows, 4, VettingSwitches(
+        sensitivity_scope=scope, perturbation_batch=batch))
+    together = stat(0)
+    for batch in (3, 5):
+        np.testing.assert_allclose(stat(batch), together, rtol=1e-4, atol=1e-12)
+
+
 def policy_space(world, states_wm):
     """World-model-normalised states as the policy (and so the transitions) sees them."""
     _, wm, _, _, policy, _ = world

@@ -67,6 +67,7 @@ class VettingSwitches:
     penalty_k: float = 1.0  # K_pen
     sensitivity_statistic: str = "delta"  # variance of the predicted change, or "next_state" (the paper's words)
     sensitivity_scope: str = "window"  # perturb every real window position, or "last" (the current (s, a) only)
+    perturbation_batch: int = 5  # perturbations computed at once (0: all K); fewer hold less memory
 
     def __post_init__(self):
         if self.sensitivity_statistic not in SENSITIVITY_STATISTICS:
@@ -169,16 +170,22 @@ def sensitivity(spec: WorldModelSpec, wm: WorldModel, states, actions, pad, hidd
         real = (1.0 - pad)[..., None]
         s_pert = states[None] + real * (perturb(k_s, states, k, sigma) - states[None])
         a_pert = actions[None] + real * (perturb(k_a, actions, k, sigma) - actions[None])
-        enc = jax.vmap(lambda s, a: model.apply(params, s, a, pad, method=model.encode))(s_pert, a_pert)
-        current = s_pert[..., -1, :]
+        encode = lambda s, a: (model.apply(params, s, a, pad, method=model.encode), s[..., -1, :])
     else:
-        current = perturb(k_s, states[..., -1, :], k, sigma)
-        a_last = perturb(k_a, actions[..., -1, :], k, sigma)
-        enc = jax.vmap(lambda s, a: model.apply(params, carries, s, a, pad[..., -1], method=model.last))(
-            current, a_last)
-    refine = lambda e: model.apply(params, hidden, e, True, method=model.refine)
-    next_states = jax.vmap(lambda e, s: decode(wm.stats, s, refine(e))[0])(enc, current)
-    samples = next_states - current if switches.sensitivity_statistic == "delta" else next_states
+        s_pert = perturb(k_s, states[..., -1, :], k, sigma)
+        a_pert = perturb(k_a, actions[..., -1, :], k, sigma)
+        encode = lambda s, a: (model.apply(params, carries, s, a, pad[..., -1], method=model.last), s)
+
+    def sample(perturbed):
+        enc, current = encode(*perturbed)
+        next_state = decode(wm.stats, current, model.apply(params, hidden, enc, True, method=model.refine))[0]
+        return next_state - current if switches.sensitivity_statistic == "delta" else next_state
+
+    # The window scope re-runs the whole encoder for each perturbation: all K at once would hold K copies of its
+    # activations, which dominates a synthesis round's memory, so they run `perturbation_batch` at a time.
+    batch = switches.perturbation_batch
+    samples = (jax.vmap(sample)((s_pert, a_pert)) if batch <= 0 or batch >= k else
+               jax.lax.map(sample, (s_pert, a_pert), batch_size=batch))
     return spread(samples)[0]
 
 
