@@ -7,8 +7,8 @@ CORL's code is never part of this repository. Get its file and pass its path, fo
 
     git clone https://github.com/corl-team/CORL && cp CORL/algorithms/offline/rebrac.py .corl/rebrac.py
 
-(or, on the project's machines, the `fetch` tool with `github:corl-team/CORL`, then
-`git --git-dir=<mirror> show HEAD:algorithms/offline/rebrac.py > .corl/rebrac.py`). Keep `.corl/` out of commits.
+(or `git --git-dir=<a mirror of CORL> show HEAD:algorithms/offline/rebrac.py > .corl/rebrac.py`). Keep `.corl/`
+out of commits.
 
 For each N, N copies of the unmodified script start at once (`--train_seed 0..N-1`) with CORL's own pyrallis flags
 `--num_epochs`, `--num_updates_on_epoch`, `--eval_every` and `--eval_episodes`, and we wait for all of them. The
@@ -39,7 +39,7 @@ process was in its timed epochs (each epoch's updates spread evenly over its int
 trust when the two totals differ. Children run with XLA_PYTHON_CLIENT_PREALLOCATE=false (unless the environment
 sets it) so that N of them fit on one GPU. `--ours` then times, in this process, once the N children have exited
 and before the next N start, this project's vmapped ReBRAC (bench/rebrac_speed.py's timing) for N seeds at the
-same sizes, so each ratio comes from the same call and a run cut short (a lease's end, `timeout`) keeps the rows
+same sizes, so each ratio comes from the same call and a run cut short (a time limit, `timeout`) keeps the rows
 it finished, ours beside CORL's. This process holds its own GPU context and ours' dataset (built once) while the
 children run; it does no work then, and it does not preallocate either.
 """

@@ -1,9 +1,10 @@
 #!/usr/bin/env bash
-# Issue 24's speed figures from one call on one GPU, each step under a time limit, one markdown file per step:
+# The speed figures of docs/benchmarks.md from one command on one GPU, each step under a time limit, one
+# markdown file per step:
 #
 #   CORL_SCRIPT=.corl/rebrac.py DATA=data/hopper_random.hdf5 OUT=speed_table bash bench/speed_table.sh
 #
-# Steps, in the order of what matters most when a lease is short (SKIP="name ..." leaves steps out):
+# Steps, in the order of what matters most when GPU time is short (SKIP="name ..." leaves steps out):
 #   fused_check     bench/fused_layer.py --check: the Pallas critic layer against XLA's on this GPU
 #   corl            bench/corl_processes.py: CORL's own ReBRAC as 1, 10, 30 processes, ours at N seeds after each N
 #                   (needs CORL_SCRIPT, CORL's algorithms/offline/rebrac.py; see that bench's docstring)
@@ -11,8 +12,8 @@
 #   morebrac_speed  bench/morebrac_speed.py: MoReBRAC's hybrid epochs against ReBRAC's, sensitivity scopes window
 #                   and last (needs DATA, a D4RL-format hopper file; its stage 1 is a short one, cached in OUT/wm)
 #   fused_layer     bench/fused_layer.py: one critic layer as XLA's kernels against one Pallas kernel
-# Smaller runs for a shorter lease: SEEDS (rebrac_speed's seed counts, default "1 10 30"), CORL_PROCS (corl's process
-# counts, default "1 10 30") and CORL_EPOCHS (its --epochs per process, default 6; the first two are not timed).
+# Smaller runs for a shorter time budget: SEEDS (rebrac_speed's seed counts, default "1 10 30"), CORL_PROCS
+# (its process counts, default "1 10 30") and CORL_EPOCHS (its --epochs per process, default 6; the first two are not timed).
 # OUT/progress says when each step started and its exit status (124: it hit its limit); OUT/DONE marks the end.
 # TOY=1 runs every step at toy sizes, which checks the script on a CPU in a few minutes; its figures mean nothing.
 set -u

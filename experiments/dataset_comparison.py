@@ -116,6 +116,13 @@ PRESETS = {
 }
 
 
+def shown(command: list[str]) -> str:
+    """A command as the logs record it: `python` for this interpreter and paths inside the repository relative to
+    it, so a log reads the same on every machine."""
+    words = ["python" if word == sys.executable else word.replace(f"{ROOT}{os.sep}", "") for word in command]
+    return shlex.join(words)
+
+
 @dataclass
 class Job:
     name: str
@@ -287,13 +294,13 @@ class Experiment:
         if job.gpu:
             env.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
         with open(self.out / "logs" / f"{job.name}.log", "ab") as log:  # the child keeps its own descriptor
-            log.write(f"$ {shlex.join(command)}\n".encode())
+            log.write(f"$ {shown(command)}\n".encode())
             log.flush()
             job.process = subprocess.Popen(command, stdout=log, stderr=subprocess.STDOUT, cwd=ROOT, env=env,
                                            process_group=0)  # its own group: stop_all signals it and its children
         job.state, job.started = "running", time.monotonic()
         with open(self.out / "commands.sh", "a") as f:
-            f.write(shlex.join(command) + "\n")
+            f.write(shown(command) + "\n")
 
     def note(self, text: str) -> None:
         with open(self.out / "logs" / "experiment.log", "a") as f:
@@ -376,7 +383,7 @@ class Experiment:
         elapsed = (time.monotonic() - self.t0) / 60
         lines = [f"# {a.env} {a.dataset}: {', '.join(a.algorithms)} ({a.preset} preset)", "",
                  f"- machine: {machine()}", f"- date: {datetime.now(timezone.utc):%Y-%m-%d %H:%M} UTC",
-                 f"- commit: {commit()}", f"- command: `{shlex.join(sys.argv)}`",
+                 f"- commit: {commit()}", f"- command: `{shown(sys.argv)}`",
                  f"- whole experiment: {elapsed:.1f} min; every command it ran is in commands.sh", "",
                  "## Datasets", "", "| file | transitions | episodes | behaviour return | normalised |",
                  "|---|--:|--:|--:|--:|"]
@@ -537,7 +544,7 @@ def main(argv=None) -> int:
         print(path.read_text() if path.exists() else f"no progress file at {path} yet")
         return 0
     experiment = Experiment(args)
-    experiment.note(f"started: {shlex.join(sys.argv)}")
+    experiment.note(f"started: {shown(sys.argv)}")
     experiment.run()
     failed = [j.name for j in experiment.jobs.values() if j.state == "failed"]
     print(f"results in {experiment.out / 'results'}" + (f"; failed: {', '.join(failed)}" if failed else ""))
