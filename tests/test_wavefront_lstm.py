@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from world_model.dynamics import DynamicsSpec, init_dynamics
-from world_model.lstm import LSTM_SCHEDULES, stack_cell_params
+from world_model.lstm import LSTM_SCHEDULES
 
 OBS, ACT, HIDDEN = 3, 2, 8
 schedules = pytest.mark.parametrize("schedule", LSTM_SCHEDULES)
@@ -181,7 +181,7 @@ def test_the_schedules_agree(history, layers):
 
 
 def flax_cells(layers, in_features, key):
-    """Per-layer Flax OptimizedLSTMCell parameters: the per-cell layout that stack_cell_params converts."""
+    """Per-layer Flax OptimizedLSTMCell parameters (`lstm_0` .. `lstm_{L-1}`)."""
     params = {}
     for layer, k in enumerate(jax.random.split(key, layers)):
         cell = nn.OptimizedLSTMCell(HIDDEN)
@@ -192,15 +192,28 @@ def flax_cells(layers, in_features, key):
     return params
 
 
+def stack_cell_params(params: dict, layers: int) -> dict:
+    """Per-cell parameters (`flax_cells` beside the other modules) in StackedLSTM's layout: the same numbers."""
+    inner = params["params"]
+    cells = [inner[f"lstm_{i}"] for i in range(layers)]
+    cat = lambda cell, side, leaf: jnp.concatenate([jnp.asarray(cell[f"{side}{g}"][leaf]) for g in "ifgo"], -1)
+    stacked = {"input_kernel": cat(cells[0], "i", "kernel"),
+               "recurrent_kernel": jnp.stack([cat(cell, "h", "kernel") for cell in cells]),
+               "bias": jnp.stack([cat(cell, "h", "bias") for cell in cells])}
+    if layers > 1:
+        stacked["hidden_kernel"] = jnp.stack([cat(cell, "i", "kernel") for cell in cells[1:]])
+    rest = {k: v for k, v in inner.items() if not k.startswith("lstm_")}
+    return {**params, "params": {"lstm": stacked, **rest}}
+
+
 @schedules
 def test_same_function_as_flax_optimized_lstm_cells(schedule):
-    """Per-cell parameters converted by stack_cell_params give what the stacked Flax cells compute."""
+    """Flax OptimizedLSTMCells' parameters, stacked, give in StackedLSTM what the Flax cells compute."""
     _, model, params = setup(5, 3, schedule=schedule)
     cells = flax_cells(3, OBS + ACT + 1, jax.random.PRNGKey(5))
     old = {"params": {**{k: v for k, v in params["params"].items() if k != "lstm"}, **cells}}
     new = stack_cell_params(old, 3)
     assert jax.tree.structure(new) == jax.tree.structure(params)
-    assert stack_cell_params(new, 3) is new
     states, actions, pad = windows((4,), 5)
     x = jnp.asarray(inputs(states, actions, pad))
 
@@ -239,20 +252,3 @@ def test_initialisers_match_optimized_lstm_cell():
         assert float(np.std(kernel)) == pytest.approx(1 / np.sqrt(kernel.shape[0]), rel=0.1)
     flax_in = flax_cells(1, OBS + ACT + 1, jax.random.PRNGKey(1))["lstm_0"]
     assert float(np.std(flax_in["ii"]["kernel"])) == pytest.approx(1 / np.sqrt(OBS + ACT + 1), rel=0.3)
-
-
-def test_models_cached_in_the_per_cell_layout_still_load(tmp_path):
-    from world_model import cache
-    from world_model.dynamics import DeltaStats
-    from world_model.model import WorldModel, WorldModelSpec
-
-    spec, _, params = setup(3, 2)
-    wm_spec = WorldModelSpec(spec, 16)
-    vae = wm_spec.vae_net.init(jax.random.PRNGKey(0), jnp.zeros((1, wm_spec.vae_net.input_dim)))
-    cells = flax_cells(2, OBS + ACT + 1, jax.random.PRNGKey(5))
-    old = {"params": {**{k: v for k, v in params["params"].items() if k != "lstm"}, **cells}}
-    z = jnp.zeros(OBS)
-    cache.save(tmp_path, WorldModel(old, vae, z, z + 1, DeltaStats(z, z + 1, jnp.zeros(()), jnp.ones(()))),
-                  wm_spec, {})
-    wm, _, _ = cache.load(tmp_path)
-    jax.tree.map(np.testing.assert_array_equal, wm.dynamics_params, stack_cell_params(old, 2))

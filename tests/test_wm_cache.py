@@ -94,7 +94,7 @@ def test_a_manifest_of_another_format_or_unreadable_is_named(tmp_path):
 
 def test_an_entry_without_a_manifest_is_a_miss(tmp_path):
     """The unchecksummed format 1 (the same three files, no manifest) and a save cut short alike; and format 1's
-    folders are not where format 2 looks: the format is part of the key."""
+    folders are not where the current format looks: the format is part of the key."""
     cfg = WorldModelConfig(cache_dir=str(tmp_path))
     folder, hit = cache.lookup(cfg, "digest", "hopper")
     assert hit is None

@@ -32,11 +32,12 @@ import numpy as np
 from offrl.cli import ExpectedError
 from offrl.run_dir import DECODE_ERRORS, checksum, write_atomic
 from world_model.dynamics import DynamicsSpec
-from world_model.lstm import resolve_schedule, stack_cell_params
+from world_model.lstm import resolve_schedule
 from world_model.model import WorldModel, WorldModelSpec, initial_world_model
 
-# In the fingerprint: entries of the unchecksummed format 1 (no manifest) sit in folders no lookup names, so misses.
-FORMAT = 2
+# In the fingerprint, so an entry of an earlier format (1: no manifest; 2: per-cell LSTM parameters possible) sits in
+# a folder no lookup names: a miss, and stage 1 trains anew.
+FORMAT = 3
 ENTRY_FILES = ("model.msgpack", "spec.json", "report.json")
 MANIFEST = "manifest.json"
 # Settings that do not change the trained model: where it is cached, and the order of the LSTM's operations.
@@ -151,8 +152,6 @@ def spec_from_json(data: bytes, lstm_schedule: str) -> WorldModelSpec:
 
 def model_from_msgpack(spec: WorldModelSpec, data: bytes) -> WorldModel:
     state = flax.serialization.msgpack_restore(data)
-    # A model cached in the per-cell layout (one OptimizedLSTMCell per layer) loads too: the same numbers.
-    state["dynamics_params"] = stack_cell_params(state["dynamics_params"], spec.dynamics.lstm_layers)
     # Only the template's structure is read: traced (eval_shape), not computed, it costs no initialisation.
     return flax.serialization.from_state_dict(jax.eval_shape(lambda: initial_world_model(spec)), state)
 

@@ -1,8 +1,7 @@
 """The world model's history encoder: L stacked LSTM layers with stacked parameters (`StackedLSTM`).
 
 The cells compute Flax's `OptimizedLSTMCell` (gates i, f, g, o; the bias on the recurrent side; lecun-normal input
-and per-gate orthogonal recurrent kernels, zero biases). `stack_cell_params` converts parameters saved in the
-per-cell layout (one `OptimizedLSTMCell` per layer) to the stacked one, so models cached in that layout still load.
+and per-gate orthogonal recurrent kernels, zero biases), with every layer's parameters in stacked arrays.
 
 Cell (layer l, position t) needs only (l - 1, t), its input, and (l, t - 1), its recurrent state, so the cells can
 run in two orders, the schedules of LSTM_SCHEDULES (`DynamicsSpec.lstm_schedule`, configured as
@@ -175,20 +174,3 @@ class StackedLSTM(nn.Module):
             cs, hs = self._position(self._per_layer(), x, list(c_prev), list(h_prev))
         new = LSTMCarry(jnp.stack(cs).reshape(L, *batch, H), jnp.stack(hs).reshape(L, *batch, H))
         return new, hs[-1].reshape(*batch, H)
-
-
-def stack_cell_params(params: dict, layers: int) -> dict:
-    """Dynamics parameters of the per-cell layout (`lstm_0` .. `lstm_{L-1}`, Flax `OptimizedLSTMCell`s) in the
-    stacked layout of `StackedLSTM` (the same numbers, rearranged); a stacked layout is returned as it is."""
-    inner = params["params"]
-    if "lstm_0" not in inner:
-        return params
-    cells = [inner[f"lstm_{i}"] for i in range(layers)]
-    cat = lambda cell, side, leaf: jnp.concatenate([jnp.asarray(cell[f"{side}{g}"][leaf]) for g in "ifgo"], -1)
-    stacked = {"input_kernel": cat(cells[0], "i", "kernel"),
-               "recurrent_kernel": jnp.stack([cat(cell, "h", "kernel") for cell in cells]),
-               "bias": jnp.stack([cat(cell, "h", "bias") for cell in cells])}
-    if layers > 1:
-        stacked["hidden_kernel"] = jnp.stack([cat(cell, "i", "kernel") for cell in cells[1:]])
-    rest = {k: v for k, v in inner.items() if not k.startswith("lstm_")}
-    return {**params, "params": {"lstm": stacked, **rest}}
