@@ -23,11 +23,10 @@ class Ablation:
     slug: str  # how a planned run is named: <algorithm>-<slug>-<dataset>
     label: str  # how the tables name the variant
     value: bool | str = False  # what the variant sets it to (a switch: false)
-    unset: bool | str = True  # what a run whose config.yaml does not hold the field ran (written before it existed)
 
     def is_off(self, flat_config: dict) -> bool:
         """Whether a run's flattened config is this variant's."""
-        return flat_config.get(self.field, self.unset) == self.value
+        return flat_config.get(self.field) == self.value
 
     def argv(self) -> list[str]:
         value = self.value if isinstance(self.value, str) else str(self.value).lower()
@@ -56,9 +55,8 @@ _MOREBRAC_ABLATIONS = (
     Ablation("morebrac.use_reward_penalty", "no_reward_penalty", "w/o reward penalty"),
     Ablation("morebrac.use_prb", "no_prb", "w/o PRB"),
     Ablation("morebrac.hybrid_sampling", "no_hybrid_sampling", "w/o hybrid sampling"),
-    # Synthesis from real windows (MBPO-style branches) instead of trajectories from reset states; runs from before
-    # the field existed rolled out from windows.
-    Ablation("morebrac.rollout_start", "window_rollouts", "window rollouts", value="window", unset="window"),
+    # Synthesis from real windows (MBPO-style branches) instead of trajectories from reset states.
+    Ablation("morebrac.rollout_start", "window_rollouts", "window rollouts", value="window"),
 )
 
 ALGORITHMS: tuple[Algorithm, ...] = (
@@ -95,14 +93,3 @@ def ablations(name: str) -> tuple[Ablation, ...]:
 def order(name: str) -> int:
     """Position in the paper's column order; unregistered names after every registered one."""
     return NAMES.index(name) if name in _BY_NAME else len(NAMES)
-
-
-def by_sections(sections) -> str:
-    """The algorithm of a config that holds `sections`, for run folders written before run.json recorded it: the
-    registered algorithm whose sections are all there, the one with the most of them (a MoReBRAC config holds
-    ReBRAC's section too); '' when none fits or two fit equally."""
-    held = set(sections)
-    fits = sorted((a for a in ALGORITHMS if set(a.sections) <= held), key=lambda a: -len(a.sections))
-    if not fits or (len(fits) > 1 and len(fits[0].sections) == len(fits[1].sections)):
-        return ""
-    return fits[0].name

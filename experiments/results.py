@@ -1,8 +1,7 @@
 """Finished run folders grouped into the cells of a results table, with the checks that keep a cell honest.
 
 A cell is one (algorithm, variant, dataset). Everything is read from the run folders (`offrl/run_dir.py`): the
-algorithm from `run.json` (for folders written before it, from the sections of `config.yaml`:
-`experiments.registry.by_sections`), the variant (the algorithm's ablation flags that are off, as the registry
+algorithm from `run.json`, the variant (the algorithm's ablation flags that are off, as the registry
 lists them) and the dataset from `config.yaml`, the final scores from `final_scores.json`, the learning curves from
 `metrics.jsonl`; run names are never parsed.
 
@@ -134,23 +133,17 @@ class Run:
 
     @functools.cached_property
     def algorithm(self) -> str:
-        """run.json's algorithm; for a folder written before run.json, the registered algorithm its config.yaml's
-        sections belong to."""
+        """run.json's algorithm."""
         name = recorded_algorithm(self.path)
-        if name:
-            return name
-        sections = [k for k, v in self.config.items() if isinstance(v, dict)]
-        name = registry.by_sections(sections)
         if not name:
-            raise TableError(f"{self.path}: no run.json, and config.yaml's sections {sorted(sections)} are those of "
-                             f"no algorithm in experiments/registry.py")
+            raise TableError(f"{self.path}: no run.json naming its algorithm; a folder made by an older version of "
+                             f"this project: run it again")
         return name
 
     @property
     def variant(self) -> tuple[str, ...]:
         """The algorithm's ablation flags (dotted fields) set to their variant's value, in the registry's order; ()
-        for the full algorithm. A flag the config does not hold counts as the registry's `unset` says (what a folder
-        written before the flag existed ran)."""
+        for the full algorithm."""
         flat = flatten_config(self.config)
         return tuple(a.field for a in registry.ablations(self.algorithm) if a.is_off(flat))
 

@@ -66,8 +66,7 @@ class PlannedRun:
         flat = flatten_config(saved)
         wrong += [f"{key}={flat[key]!r} (planned {text})" for key, text in _overrides(self.extra)
                   if key in flat and not _same_value(flat[key], text)]
-        sections = [k for k, v in saved.items() if isinstance(v, dict)]
-        held = recorded_algorithm(self.folder) or registry.by_sections(sections)
+        held = recorded_algorithm(self.folder)
         if held != self.algorithm:
             wrong.append(f"a {held or 'unrecognised'} run (planned {self.algorithm})")
         else:

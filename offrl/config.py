@@ -463,7 +463,7 @@ def load_config(config_class: type[C], sections: str | tuple[str, ...] | None = 
     from offrl import run_dir  # here: run_dir reads this module
 
     if resume:
-        run_dir.check_resumable(resume, config_class.algorithm if starts_run else "", section_fields(config_class))
+        run_dir.check_resumable(resume, config_class.algorithm if starts_run else "")
         path = os.path.join(resume, "config.yaml")
     raw = {}
     if path:

@@ -35,7 +35,7 @@ import numpy as np
 import yaml
 
 from offrl.cli import ExpectedError
-from offrl.config import dataset_label, section_fields
+from offrl.config import dataset_label
 
 CHECKPOINT_MAGIC = b"OFFRL-CHECKPOINT-1\n"
 # What flax's msgpack_restore (and json.loads) raise on bytes that are not what was written: garbage, not a bug.
@@ -79,7 +79,7 @@ def unwritable(folder: Path) -> str:
 
 
 def folder_algorithm(folder: Path) -> str:
-    """The algorithm of the run in `folder` as its run.json records it ('' for a folder written before run.json)."""
+    """The algorithm of the run in `folder` as its run.json records it ('' where there is none)."""
     meta = Path(folder) / "run.json"
     if not meta.exists():
         return ""
@@ -95,15 +95,6 @@ def _sweep_of(folder: Path) -> str:
         return str(json.loads((Path(folder) / "run.json").read_text()).get("sweep", ""))
     except (OSError, json.JSONDecodeError, AttributeError):
         return ""
-
-
-def folder_sections(folder: Path) -> tuple[str, ...]:
-    """The sections of the config.yaml in `folder`: its top-level keys that hold a mapping (() when unreadable)."""
-    try:
-        config = yaml.safe_load((Path(folder) / "config.yaml").read_text()) or {}
-    except (OSError, yaml.YAMLError):
-        return ()
-    return tuple(k for k, v in config.items() if isinstance(v, dict)) if isinstance(config, dict) else ()
 
 
 def write_atomic(path: Path, data: bytes) -> None:
@@ -173,7 +164,7 @@ class RunDir:
         `write_config` once its checkpoint has loaded."""
         if config.resume:
             folder = Path(config.resume)
-            check_resumable(folder, algorithm, section_fields(type(config)))
+            check_resumable(folder, algorithm)
             return cls(folder, config, algorithm)
         folder = new_run_folder(config, algorithm)
         run = cls(folder, config, algorithm)
@@ -286,10 +277,9 @@ def new_run_folder(config, algorithm: str) -> Path:
     return folder
 
 
-def check_resumable(folder: Path, algorithm: str, sections: tuple[str, ...] | None = None) -> None:
+def check_resumable(folder: Path, algorithm: str) -> None:
     """`folder` holds a run of `algorithm` (nothing is checked when `algorithm` is ''); else a RunDirError saying
-    what it holds. A folder written before run.json holds a run of another algorithm when its config.yaml's
-    sections are not `sections`, those of the config class resuming it (when given)."""
+    what it holds."""
     folder = Path(folder)
     if not (folder / "config.yaml").exists():
         raise RunDirError(f"--resume {folder}: no config.yaml there; is it a run folder of this project?")
@@ -303,9 +293,9 @@ def check_resumable(folder: Path, algorithm: str, sections: tuple[str, ...] | No
     if held and held != algorithm:
         raise RunDirError(f"--resume {folder}: the folder holds a {held} run, and this script trains {algorithm}; "
                           f"resume it with algorithms/{held}.py")
-    if not held and sections is not None and set(folder_sections(folder)) != set(sections):
-        raise RunDirError(f"--resume {folder}: the folder holds a run of another algorithm (its config.yaml has the "
-                          f"sections {sorted(folder_sections(folder))}, and this script, {algorithm}, reads "
-                          f"{sorted(sections)}); resume it with the script that wrote it")
+    if not held:
+        raise RunDirError(f"--resume {folder}: no run.json there naming the run's algorithm; a folder made by an "
+                          f"older version of this project cannot be resumed: start the run again under a new "
+                          f"--run_name")
     if (folder / "checkpoint.msgpack").exists():  # a damaged checkpoint fails before the data and the compile
         read_checkpoint(folder / "checkpoint.msgpack")

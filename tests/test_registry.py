@@ -30,16 +30,12 @@ def test_each_entry_matches_its_script_and_config_class(entry):
         kind, default = flat[ablation.field]
         assert default != ablation.value and isinstance(ablation.value, kind), ablation  # the full algorithm differs
         if kind is bool:
-            assert default is True and ablation.value is False and ablation.unset is True, ablation
+            assert default is True and ablation.value is False, ablation
     assert len({a.slug for a in entry.ablations}) == len(entry.ablations)
 
 
-def test_names_are_unique_and_old_folders_are_told_apart_by_their_sections():
+def test_names_are_unique_and_unknown_ones_refused():
     assert len(set(registry.NAMES)) == len(registry.NAMES)
-    for entry in registry.ALGORITHMS:
-        assert registry.by_sections(entry.sections) == entry.name
-        assert registry.by_sections([*entry.sections, "some_other_section"]) == entry.name
-    assert registry.by_sections(["world_model"]) == ""
     with pytest.raises(registry.UnknownAlgorithm, match="no algorithm 'nope'"):
         registry.get("nope")
 

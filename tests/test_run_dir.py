@@ -114,11 +114,11 @@ def test_resuming_with_another_algorithm_says_what_the_folder_holds(finished, tm
     with pytest.raises(RunDirError, match=rf"--resume {folder}: the folder holds a rebrac run, and this script "
                                           r"trains td3_bc; resume it with algorithms/rebrac.py"):
         td3_bc.main(["--resume", str(folder)])
-    (folder / "run.json").unlink()  # a folder written before run.json: its config's sections tell
-    with pytest.raises(RunDirError, match=r"the folder holds a run of another algorithm \(its config.yaml has the "
-                                          r"sections \['rebrac'\], and this script, td3_bc, reads \['td3_bc'\]\)"):
-        td3_bc.main(["--resume", str(folder)])
-    check_resumable(folder, "rebrac", ("rebrac",))  # the sections of the script that wrote it: resumable
+    (folder / "run.json").unlink()  # a folder of an older version: no algorithm recorded, nothing to resume
+    with pytest.raises(RunDirError, match=r"no run.json there naming the run's algorithm; a folder made by an older "
+                                          r"version"):
+        rebrac.main(["--resume", str(folder)])
+    check_resumable(folder, "")  # a script that does not start a run (a bench) reads any run folder
 
 
 def test_a_checkpoint_of_another_architecture_says_what_it_holds(finished):

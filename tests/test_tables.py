@@ -347,13 +347,11 @@ def test_rows_are_named_after_the_file_a_run_read():
     assert dataset_row(own) == ("hopper_sac", "other", "hopper")
 
 
-def test_committed_run_folders_without_run_json_rebuild_their_tables(tmp_path):
-    """docs/results/ holds run folders written before run.json: their algorithm comes from their config sections
-    (experiments.registry.by_sections), and the builder rebuilds the committed tables from them exactly."""
+def test_committed_run_folders_rebuild_their_tables(tmp_path):
+    """The builder rebuilds the tables committed in docs/results/ from their run folders exactly."""
     results = os.path.join(os.path.dirname(__file__), os.pardir, "docs", "results")
     short, based = os.path.join(results, "gpu_h100_short_runs"), os.path.join(results, "gpu_h100_model_based_runs")
     runs = find_runs([os.path.join(short, "runs"), os.path.join(based, "runs")], log=lambda _: None)
-    assert not any(os.path.exists(os.path.join(run.path, "run.json")) for run in runs)
     assert sorted({run.algorithm for run in runs}) == sorted(registry.NAMES)
     for folder, command in ((os.path.join(results, "cpu_ablation"), "ablation"), (short, "main")):
         assert main([command, os.path.join(folder, "runs"), "--out", str(tmp_path / command)]) == 0

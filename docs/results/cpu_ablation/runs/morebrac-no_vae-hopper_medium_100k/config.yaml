@@ -38,6 +38,7 @@ morebrac:
   synth_every: 250
   rollouts: 256
   rollout_length: 5
+  rollout_start: window
   exploration_noise: 0.1
   synthetic_capacity: 50000
   salient_capacity: 5000

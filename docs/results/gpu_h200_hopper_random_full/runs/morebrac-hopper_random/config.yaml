@@ -40,6 +40,7 @@ morebrac:
   synth_every: 1000
   rollouts: 10000
   rollout_length: 5
+  rollout_start: window
   exploration_noise: 0.1
   synthetic_capacity: 1000000
   salient_capacity: 100000
