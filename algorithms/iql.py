@@ -45,11 +45,12 @@ import numpy as np
 import optax
 
 from offrl.cli import run_main
-from offrl.config import TrainConfig, at_least, check_td_learning, in_range, load_config, positive_finite
 from offrl.datasets import DatasetError, Transitions
 from offrl.networks import MLP, CriticEnsemble, Learner
 from offrl.replay import uniform_epoch
+from offrl.run_dir import load_config
 from offrl.sweep import float_sweep
+from offrl.train_config import TrainConfig, at_least, check_td_learning, in_range, positive_finite
 from offrl.training import Algorithm, load_training_data, train
 
 LOG_STD_MIN, LOG_STD_MAX = -20.0, 2.0

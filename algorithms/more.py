@@ -29,7 +29,8 @@ from typing import ClassVar
 from algorithms.morebrac import MoReBRACParams, check_schedule_fits, run
 from algorithms.td3_bc import TD3BC, TD3BCParams
 from offrl.cli import run_main
-from offrl.config import TrainConfig, load_config
+from offrl.run_dir import load_config
+from offrl.train_config import TrainConfig
 from world_model.train import WorldModelConfig
 
 

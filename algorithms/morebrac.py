@@ -37,11 +37,13 @@ import numpy as np
 
 from algorithms.rebrac import REBRAC_SWEEPABLE, ActorCritic, ReBRACParams, ReBRACState, check_multiple, make_epoch
 from offrl.cli import run_main
-from offrl.config import FieldError, TrainConfig, at_least, in_range, load_config, one_of
+from offrl.config import FieldError
 from offrl.datasets import StateNormalizer, Transitions, load_arrays
 from offrl.envs import EnvSpec, normalized_score
 from offrl.replay import RingBuffer, sample_uniform
+from offrl.run_dir import load_config
 from offrl.sweep import Sweep, member_arrays, setting_folder, settings, with_values
+from offrl.train_config import TrainConfig, at_least, in_range, one_of
 from offrl.training import Algorithm, load_training_data, train
 from world_model.dynamics import DynamicsSpec
 from world_model.rollouts import (

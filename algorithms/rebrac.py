@@ -25,11 +25,13 @@ import jax.numpy as jnp
 import optax
 
 from offrl.cli import run_main
-from offrl.config import FieldError, TrainConfig, at_least, check_td_learning, load_config
+from offrl.config import FieldError
 from offrl.datasets import Transitions
 from offrl.networks import CriticEnsemble, DeterministicActor, Learner
 from offrl.replay import uniform_epoch
+from offrl.run_dir import load_config
 from offrl.sweep import float_sweep
+from offrl.train_config import TrainConfig, at_least, check_td_learning
 from offrl.training import Algorithm, load_training_data, train
 
 

@@ -68,10 +68,12 @@ import numpy as np
 import optax
 
 from offrl.cli import run_main
-from offrl.config import FieldError, TrainConfig, at_least, check_td_learning, load_config, positive_finite
+from offrl.config import FieldError
 from offrl.datasets import Transitions
 from offrl.networks import CriticEnsemble, Learner, pytorch_uniform, uniform
 from offrl.replay import uniform_epoch
+from offrl.run_dir import load_config
+from offrl.train_config import TrainConfig, at_least, check_td_learning, positive_finite
 from offrl.training import Algorithm, load_training_data, train
 
 

@@ -34,10 +34,11 @@ import optax
 
 from algorithms.rebrac import ActorCritic, ReBRACState, check_multiple, offline_algorithm
 from offrl.cli import run_main
-from offrl.config import TrainConfig, at_least, check_td_learning, load_config
 from offrl.datasets import Transitions
 from offrl.networks import CriticEnsemble, DeterministicActor
+from offrl.run_dir import load_config
 from offrl.sweep import float_sweep
+from offrl.train_config import TrainConfig, at_least, check_td_learning
 from offrl.training import Algorithm, load_training_data, train
 
 

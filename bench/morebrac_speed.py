@@ -39,9 +39,9 @@ from timing import compiled_cost, time_epochs
 
 from algorithms import morebrac, rebrac
 from offrl.cli import HelpFormatter
-from offrl.config import load_config
 from offrl.datasets import load_arrays
 from offrl.envs import env_spec
+from offrl.run_dir import load_config
 from offrl.seeds import seed_keys
 from offrl.training import load_training_data
 from world_model.dynamics import zero_hidden

@@ -21,10 +21,10 @@ import numpy as np
 
 from algorithms import morebrac, rebrac
 from offrl.cli import HelpFormatter
-from offrl.config import load_config
 from offrl.datasets import StateNormalizer
 from offrl.networks import actor_layers
 from offrl.policies import ProjectActor, load_policy
+from offrl.run_dir import load_config
 from world_model.rollouts import PolicyView, RolloutSettings, Simulator, synthesize
 from world_model.sequences import load_trajectories, make_trajectories
 from world_model.train import r2_per_step, sources, split_episodes, world_model_for

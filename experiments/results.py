@@ -30,7 +30,7 @@ import numpy as np
 import yaml
 
 from experiments import registry
-from offrl.config import dataset_name
+from offrl.datasets import dataset_name
 from offrl.envs import DATASET_TYPES, ENV_SPECS, parse_dataset_name
 from offrl.plotting import eval_curve
 
@@ -62,7 +62,7 @@ def dataset_row(config: dict) -> tuple[str, str, str]:
     """(row name, dataset type, env) of a run's dataset. A run that read `dataset_path` is named after that file:
     its D4RL name when the file has D4RL's cache name ("hopper_medium-v2.hdf5"), else the file's stem with type
     "other", so a self-collected file never passes for the D4RL dataset its config names. A run that read
-    `dataset` alone is named by it (a Minari id as `offrl.config.dataset_name` writes it, safe as a file name)."""
+    `dataset` alone is named by it (a Minari id as `offrl.datasets.dataset_name` writes it, safe as a file name)."""
     name = config.get("dataset") or ""
     path = config.get("dataset_path") or ""
     stem = os.path.basename(os.path.normpath(path)).removesuffix(".hdf5") if path else ""

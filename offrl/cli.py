@@ -1,11 +1,6 @@
-"""What every script's `if __name__ == "__main__":` runs: expected errors as one line, without a traceback.
-
-An expected error is one the user can act on from its message alone: a config (offrl.config.ConfigError), a
-dataset (offrl.datasets.DatasetError), a run folder or checkpoint (offrl.run_dir.RunDirError), a world-model cache
-entry or folder (world_model.cache.CacheError), a run that diverged (offrl.training.TrainingDiverged). They derive
-from `ExpectedError`; `run_main` prints "error: <message>" to stderr and exits with status 2 (a config) or 1 (the
-others). Anything else is a bug and keeps its traceback, and OFFRL_DEBUG=1 keeps it for expected errors too.
-"""
+"""What every script's `if __name__ == "__main__":` runs: an `ExpectedError` (a config, dataset, run folder, cache
+entry or diverged run the user can act on from its message) as one line, "error: <message>", and exit status 2 (a
+config) or 1; anything else keeps its traceback, and OFFRL_DEBUG=1 keeps it for expected errors too."""
 
 from __future__ import annotations
 
@@ -18,23 +13,15 @@ from collections.abc import Callable
 DEBUG_VARIABLE = "OFFRL_DEBUG"
 
 
-class HelpFormatter(argparse.RawDescriptionHelpFormatter, argparse.ArgumentDefaultsHelpFormatter):
-    """The module docstring as written, and every option's default in --help (unless its help names it)."""
-
-    @staticmethod
-    def _has_default(action) -> bool:
-        return action.default is not None and action.default is not False  # no "(default: None)" on every flag
+class HelpFormatter(argparse.RawDescriptionHelpFormatter):
+    """The module docstring as written, and each option's default in --help (not None or a flag's False)."""
 
     def _format_action(self, action):
-        if action.help is None and action.option_strings and self._has_default(action):
+        if (action.option_strings and not any(action.default is x for x in (None, False, argparse.SUPPRESS))
+                and "default" not in (action.help or "")):
             action = copy.copy(action)
-            action.help = "default: %(default)s"
+            action.help = f"{action.help} (default: %(default)s)" if action.help else "default: %(default)s"
         return super()._format_action(action)
-
-    def _get_help_string(self, action):
-        if not self._has_default(action) or "default" in (action.help or ""):
-            return action.help
-        return super()._get_help_string(action)
 
 
 class ExpectedError(Exception):

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 from pathlib import Path
 from typing import NamedTuple
 
@@ -299,3 +300,25 @@ class StateNormalizer(NamedTuple):
         return transitions._replace(
             observations=self(transitions.observations), next_observations=self(transitions.next_observations)
         )
+
+
+def safe_name(text: str) -> str:
+    """`text` as one folder-name component: every run of characters other than letters, digits, '.', '_' and '-'
+    (a path separator, a colon, a space) becomes '_'."""
+    return re.sub(r"[^A-Za-z0-9._-]+", "_", text).strip("_")
+
+
+def dataset_name(dataset: str, dataset_path: str = "") -> str:
+    """The dataset's id, safe as a folder name and a table row: a D4RL name as it is, a Minari id without its
+    'minari:' and with '_' for '/' ("minari:probe/hopper-random-v0" -> "probe_hopper-random-v0"), or the stem of
+    the file (or folder) when only a path is given."""
+    if dataset:
+        return safe_name(dataset.removeprefix("minari:"))
+    if dataset_path:
+        return safe_name(os.path.basename(os.path.normpath(dataset_path)).removesuffix(".hdf5"))
+    return ""
+
+
+def dataset_label(config) -> str:
+    """`dataset_name` of a config: what run folders, progress bars and plots call its dataset."""
+    return dataset_name(config.dataset, config.dataset_path)

@@ -35,7 +35,9 @@ import numpy as np
 import yaml
 
 from offrl.cli import ExpectedError
-from offrl.config import dataset_label
+from offrl.config import ConfigError, build_config, parse_options, read_file
+from offrl.datasets import dataset_label
+from offrl.sweep import check_sweep
 
 CHECKPOINT_MAGIC = b"OFFRL-CHECKPOINT-1\n"
 # What flax's msgpack_restore (and json.loads) raise on bytes that are not what was written: garbage, not a bug.
@@ -95,6 +97,67 @@ def _sweep_of(folder: Path) -> str:
         return str(json.loads((Path(folder) / "run.json").read_text()).get("sweep", ""))
     except (OSError, json.JSONDecodeError, AttributeError):
         return ""
+
+
+# What `--resume DIR` may change: how long the run goes on and how it is run or logged, not what it trains.
+RESUME_OVERRIDES = ("num_epochs", "time_limit_minutes", "eval_every", "num_devices", "scan_unroll", "wandb_mode",
+                    "wandb_project", "world_model.cache_dir", "world_model.lstm_schedule")
+
+
+def load_config(config_class: type, sections=None, argv: list[str] | None = None, starts_run: bool = True):
+    """A script's config (`offrl.config.build_config`) from `--config FILE` and the command line, or with
+    `--resume DIR` from that run folder's config.yaml, of which only RESUME_OVERRIDES and the class's
+    `resume_overrides` may change. With `starts_run` (a training script) the folder must hold a run of the class's
+    algorithm, and the output folder must be writable and the run name free, before any data are read."""
+    options = parse_options(config_class, argv)
+    path, resume = options.pop("config", ""), str(options.pop("resume", ""))
+    if resume and path:
+        raise ConfigError(f"--resume {resume} continues that run with its own config ({resume}/config.yaml); "
+                          f"--config {path} cannot be combined with it (override single fields instead, e.g. "
+                          f"--num_epochs N)")
+    if resume:
+        check_resumable(Path(resume), config_class.algorithm if starts_run else "")
+        path = os.path.join(resume, "config.yaml")
+    raw, source = read_file(path), path or "defaults"
+    config = build_config(config_class, sections, raw, options, source)
+    if resume:
+        check_resume_overrides(build_config(config_class, sections, raw, {}, source), config, resume)
+        config = dataclasses.replace(config, resume=resume)
+    if config.sweep:
+        check_sweep(config)  # every setting of the grid validated as a plain config with its values
+    if starts_run and config_class.algorithm:
+        folder = resume or config.output_dir
+        reason = unwritable(Path(folder))
+        if reason:
+            raise RunDirError(f"{'--resume' if resume else 'output_dir'} {folder} cannot be written ({reason}); "
+                              f"pass a writable --output_dir")
+        if not resume and config.run_name:
+            new_run_folder(config, config_class.algorithm)
+    return config
+
+
+def flat_fields(config, prefix: str = "") -> dict:
+    flat = {}
+    for f in dataclasses.fields(config):
+        value = getattr(config, f.name)
+        if dataclasses.is_dataclass(value):
+            flat.update(flat_fields(value, f"{prefix}{f.name}."))
+        else:
+            flat[prefix + f.name] = value
+    return flat
+
+
+def check_resume_overrides(saved, asked, resume: str) -> None:
+    """`--resume` continues the run its folder holds: only RESUME_OVERRIDES and the config class's own
+    `resume_overrides` may differ from its config.yaml."""
+    before, after = flat_fields(saved), flat_fields(asked)
+    may_change = RESUME_OVERRIDES + type(asked).resume_overrides
+    changed = [k for k in after if k not in may_change and after[k] != before.get(k)]
+    if changed:
+        shown = ", ".join(f"{k} (the run has {before.get(k)!r}, asked {after[k]!r})" for k in changed)
+        raise ConfigError(f"--resume {resume} continues that run as it was configured; it cannot change {shown}. "
+                          f"On resume only {', '.join(may_change)} may change; start a new run (a new "
+                          f"--run_name) for other settings")
 
 
 def write_atomic(path: Path, data: bytes) -> None:

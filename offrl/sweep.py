@@ -38,7 +38,8 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from offrl.config import ConfigError, TrainConfig, _decode_value, _Typed, section_fields, validate_config
+from offrl.config import ConfigError, Typed, decode_value, section_fields, validate_config
+from offrl.train_config import TrainConfig
 
 SYNTAX = "section.field=v1,v2,... (e.g. rebrac.actor_bc_coef=0.001,0.01,0.1)"
 
@@ -114,7 +115,7 @@ def axes(config: TrainConfig) -> list[Axis]:
             raise ConfigError(f"--sweep {name}: given twice; list all its values in one --sweep {name}=v1,v2,...")
         seen.add(name)
         try:
-            values = tuple(_decode_value(name, _Typed(v), kind, "--sweep") for v in items)
+            values = tuple(decode_value(name, Typed(v), kind, "--sweep") for v in items)
         except ConfigError as error:
             raise ConfigError(f"--sweep {entry!r}: {str(error).removesuffix(' (command line)')}") from None
         if len(set(values)) < len(values):
@@ -146,7 +147,7 @@ def label(setting: dict[str, Any]) -> str:
 
 def setting_folder(index: int, setting: dict[str, Any]) -> str:
     """The subfolder of setting `index`: "03-actor_bc_coef=0.01-tau=0.005" (the field names without section)."""
-    from offrl.config import safe_name
+    from offrl.datasets import safe_name
 
     parts = [f"{safe_name(k.rpartition('.')[2])}={safe_name(f'{v:g}' if isinstance(v, float) else str(v))}"
              for k, v in setting.items()]

@@ -26,8 +26,8 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from offrl.cli import ExpectedError
-from offrl.config import ConfigError, TrainConfig, dataset_label, validate_config
-from offrl.datasets import Dataset, StateNormalizer, Transitions, dataset_from_arrays, load_dataset
+from offrl.config import ConfigError, validate_config
+from offrl.datasets import Dataset, StateNormalizer, Transitions, dataset_from_arrays, dataset_label, load_dataset
 from offrl.evaluation import Evaluator
 from offrl.networks import export_actor
 from offrl.plotting import plot_learning_curve
@@ -35,6 +35,7 @@ from offrl.run_dir import RunDir, RunDirError, read_checkpoint
 from offrl.seeds import SeedPlacement, seed_keys, seed_placement
 from offrl.sweep import Sweep, member_keys, setting_config, setting_folder, write_sweep_json
 from offrl.sweep import label as sweep_label
+from offrl.train_config import TrainConfig
 
 clock = time.monotonic  # what the time limit reads; tests replace it
 

@@ -1,8 +1,8 @@
 """`--help` works for every script and lists its fields.
 
-pyrallis takes each field's help text from its comment and argparse %-formats help strings, so a comment with a
-`%` would crash `--help` unless escaped (offrl/config.py escapes it). Each script's own `main(["--help"])` is the path
-`python <script> --help` takes (load_config, pyrallis, argparse), without a new interpreter's imports per script.
+Each field's help text is its comment, and argparse %-formats help strings, so a comment with a `%` would crash
+`--help` unless escaped (offrl/config.py escapes it). Each script's own `main(["--help"])` is the path
+`python <script> --help` takes (load_config, argparse), without a new interpreter's imports per script.
 """
 
 import pytest

@@ -4,7 +4,8 @@
 import pytest
 
 from algorithms import iql, more, morebrac, rebrac, sac_rnd, td3_bc
-from offrl.config import ConfigError, load_config
+from offrl.config import ConfigError
+from offrl.run_dir import load_config
 from world_model import train as wm_train
 
 MOREBRAC = (morebrac.MoReBRACConfig, ("rebrac", "morebrac", "world_model"))
@@ -53,10 +54,10 @@ def test_integers_refuse_fractions_on_the_command_line_and_in_yaml(tmp_path):
         load("--rebrac.batch_size", "True")
     path = tmp_path / "c.yaml"
     path.write_text("updates_per_epoch: 20.7\n")
-    with pytest.raises(ConfigError, match=rf"updates_per_epoch: expected an integer, got 20.7 \({path}\)"):
+    with pytest.raises(ConfigError, match=rf"updates_per_epoch: expected an integer, got '20.7' \({path}\)"):
         load("--config", str(path))
     path.write_text("updates_per_epoch: true\n")
-    with pytest.raises(ConfigError, match="updates_per_epoch: expected an integer, got True"):
+    with pytest.raises(ConfigError, match="updates_per_epoch: expected an integer, got 'true'"):
         load("--config", str(path))
     # Whole numbers in any spelling are integers: 1e3 (a string to PyYAML) and 2000.0.
     path.write_text("updates_per_epoch: 1e3\nnum_epochs: 2000.0\n")

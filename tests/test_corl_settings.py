@@ -21,7 +21,7 @@ import math
 import pytest
 
 from algorithms import iql, more, morebrac, rebrac, sac_rnd, td3_bc
-from offrl.config import load_config
+from offrl.run_dir import load_config
 
 ENVS = ("halfcheetah", "hopper", "walker2d")
 KINDS = ("random", "medium", "medium_replay", "medium_expert", "expert", "full_replay")

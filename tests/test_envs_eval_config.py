@@ -6,10 +6,11 @@ import numpy as np
 import pytest
 
 from algorithms.rebrac import ActorCritic, ReBRACConfig, ReBRACParams
-from offrl.config import ConfigError, load_config
+from offrl.config import ConfigError
 from offrl.datasets import StateNormalizer
 from offrl.envs import ENV_SPECS, env_spec, make_env, normalized_score
 from offrl.evaluation import Evaluator
+from offrl.run_dir import load_config
 
 
 def test_normalized_score_uses_d4rl_reference_returns():

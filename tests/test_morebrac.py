@@ -18,10 +18,10 @@ from algorithms.morebrac import (
     uniform_batches,
 )
 from algorithms.rebrac import ActorCritic, ReBRACParams
-from offrl.config import TrainConfig
 from offrl.datasets import StateNormalizer, Transitions, load_dataset
 from offrl.envs import env_spec
 from offrl.replay import RingBuffer
+from offrl.train_config import TrainConfig
 from tests.reference import TINY_WORLD_MODEL, windows_at
 from world_model.dynamics import zero_hidden
 from world_model.rollouts import (

@@ -61,7 +61,7 @@ def test_offrl_code_names_no_algorithm():
     adding an algorithm never means editing the runtime library."""
     names = set(registry.NAMES)
     long_names = {n for n in names if len(n) > 4}
-    allowed = {("config.py", "morebrac")}  # TrainConfig.wandb_project's default: the project's name
+    allowed = {("train_config.py", "morebrac")}  # TrainConfig.wandb_project's default: the project's name
 
     def named(word: str) -> bool:
         word = word.lower()

@@ -12,8 +12,17 @@ import yaml
 import offrl.training
 from algorithms import rebrac, td3_bc
 from experiments.results import dataset_row, find_runs, group_cells
-from offrl.config import ConfigError, TrainConfig, check_resume_overrides, load_config
-from offrl.run_dir import RunDir, RunDirError, check_resumable, new_run_folder, read_checkpoint
+from offrl.config import ConfigError
+from offrl.run_dir import (
+    RunDir,
+    RunDirError,
+    check_resumable,
+    check_resume_overrides,
+    load_config,
+    new_run_folder,
+    read_checkpoint,
+)
+from offrl.train_config import TrainConfig
 from tests.reference import nan_after_actor_steps
 
 TINY = ["--num_epochs", "2", "--updates_per_epoch", "4", "--eval_every", "2", "--eval_episodes", "1",

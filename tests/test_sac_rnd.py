@@ -18,9 +18,9 @@ from algorithms.sac_rnd import (
     SACRNDParams,
     make_algorithm,
 )
-from offrl.config import load_config
 from offrl.networks import Learner, export_actor
 from offrl.policies import load_policy
+from offrl.run_dir import load_config
 from tests.reference import np_critics, random_transitions
 
 OBS, ACT, B = 3, 2, 16

@@ -13,10 +13,10 @@ import yaml
 
 from algorithms import iql, more, morebrac, rebrac, sac_rnd, td3_bc
 from offrl.cli import run_main
-from offrl.config import ConfigError, load_config
+from offrl.config import ConfigError
 from offrl.datasets import StateNormalizer, Transitions, load_arrays
 from offrl.envs import env_spec
-from offrl.run_dir import RunDirError
+from offrl.run_dir import RunDirError, load_config
 from offrl.seeds import seed_keys, seed_placement
 from offrl.sweep import float_sweep, member_arrays, member_keys, settings, with_values
 from tests.reference import interrupt_at_evaluation

@@ -17,8 +17,8 @@ from experiments import registry
 from experiments.results import TableError, find_runs, group_cells
 from experiments.runner import PlannedRun, plan_runs
 from experiments.tables import ablation_table, main, main_table, plot_curves
-from offrl.config import TrainConfig
 from offrl.run_dir import RunDir
+from offrl.train_config import TrainConfig
 
 
 def _other_config(section: str):

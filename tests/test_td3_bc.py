@@ -9,9 +9,8 @@ import pytest
 
 from algorithms import rebrac, td3_bc
 from algorithms.td3_bc import TD3BC, TD3BCParams
-from offrl.config import load_config
 from offrl.networks import actor_layers
-from offrl.run_dir import read_checkpoint
+from offrl.run_dir import load_config, read_checkpoint
 from tests.reference import np_actor, np_critics, random_transitions, tree_equal, with_moved_targets
 
 OBS, ACT, HIDDEN = 3, 2, 8

@@ -10,7 +10,7 @@ import pytest
 
 import world_model.train as wm_train
 from offrl.cli import run_main
-from offrl.config import TrainConfig
+from offrl.train_config import TrainConfig
 from world_model import cache
 from world_model.cache import CacheError
 from world_model.dynamics import DynamicsSpec

@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 
 import world_model.train as wm_train
-from offrl.config import TrainConfig
 from offrl.envs import env_spec
+from offrl.train_config import TrainConfig
 from tests.reference import TINY_WORLD_MODEL, windows_at
 from world_model import cache, sequences
 from world_model.dynamics import DeltaStats, DynamicsSpec, init_dynamics, zero_hidden
@@ -383,7 +383,8 @@ def test_lstm_schedule_is_not_in_the_fingerprint_and_is_checked(hopper_random_fi
     with pytest.raises(ValueError,
                        match=r"DynamicsSpec.lstm_schedule must be one of 'layers', 'wavefront', got 'auto'"):
         DynamicsSpec(2, 1, lstm_schedule="auto")  # a spec is concrete: configs resolve "auto" before building one
-    from offrl.config import ConfigError, load_config
+    from offrl.config import ConfigError
+    from offrl.run_dir import load_config
 
     config = load_config(wm_train.StageOneConfig, ("world_model",), ["--world_model.lstm_schedule", "wavefront"])
     assert config.world_model.lstm_schedule == "wavefront"

@@ -24,9 +24,11 @@ import numpy as np
 import optax
 
 from offrl.cli import run_main
-from offrl.config import FieldError, TrainConfig, at_least, in_range, load_config, positive_finite
+from offrl.config import FieldError
 from offrl.datasets import DatasetError
 from offrl.envs import EnvSpec, parse_dataset_name
+from offrl.run_dir import load_config
+from offrl.train_config import TrainConfig, at_least, in_range, positive_finite
 from world_model.cache import check_writable, data_digest, lookup, save
 from world_model.dynamics import DeltaStats, DynamicsSpec, decode, init_dynamics, shift_window, zero_hidden
 from world_model.lstm import check_schedule, resolve_schedule

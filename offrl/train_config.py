@@ -1,0 +1,123 @@
+"""What every algorithm's config holds (`TrainConfig`, the shared fields: data, seeds, schedule, evaluation and
+outputs), and the value checks that config classes' `validate()` methods use (each raises `FieldError` with the
+field's own name; `offrl.config.validate_config` names it dotted)."""
+
+import math
+import os
+from dataclasses import dataclass, field
+from typing import ClassVar
+
+from offrl.config import FieldError
+from offrl.envs import env_spec, parse_dataset_name
+
+WANDB_MODES = ("online", "offline", "disabled")
+SEED_LOOP_MODES = ("auto", "on", "off")
+
+
+@dataclass
+class TrainConfig:
+    """Fields every algorithm shares: data, seeds, schedule, evaluation and outputs."""
+
+    dataset: str = ""  # D4RL name such as hopper-medium-v2, or "minari:<id>" for a local Minari dataset
+    dataset_path: str = ""  # any D4RL-format hdf5 file or Minari folder; overrides the name's location
+    env: str = ""  # hopper | halfcheetah | walker2d; empty: from the dataset name or file metadata
+    seed: int = 0  # seeds seed, seed + 1, ..., seed + num_seeds - 1 are trained
+    num_seeds: int = 1  # independent seeds trained together in one vmapped program
+    num_devices: int = 0  # devices the seeds are split over (0: the most that split num_seeds evenly)
+    # seeds one after another (lax.map), so seed k's bits do not depend on num_seeds (offrl/seeds.py), or vmapped
+    # together; auto: the loop on one CPU device, vmap on GPUs
+    seed_loop: str = "auto"
+    num_epochs: int = 1000
+    updates_per_epoch: int = 1000  # gradient updates inside one jitted epoch
+    scan_unroll: int = 1  # unroll factor of the update scan: a speed knob, the updates are the same
+    eval_every: int = 5  # epochs between evaluations (and checkpoints)
+    eval_episodes: int = 10  # episodes per seed
+    eval_seed: int = 0  # episode j of every evaluation resets its environment with seed eval_seed + j
+    # Stop at the end of the first epoch that ends past this many minutes of training in this process (compiling
+    # included; a resumed run counts from its resume), then evaluate, checkpoint and write the final outputs with
+    # the updates reached; `--resume` continues to num_epochs. 0: no limit.
+    time_limit_minutes: float = 0.0
+    normalize_states: bool = True
+    output_dir: str = "runs"
+    run_name: str = ""  # empty: <algorithm>-<dataset>-seed<seed>-<time>
+    wandb_mode: str = "offline"  # online | offline | disabled
+    wandb_project: str = "morebrac"
+    resume: str = ""  # a run folder: continue it from its last checkpoint with its saved config
+    # A hyperparameter grid trained beside the seeds in one program: "section.field=v1,v2,..." per swept field,
+    # repeatable (--sweep rebrac.actor_bc_coef=0.01,0.1 --sweep rebrac.tau=0.005,0.01); docs/sweeps.md
+    sweep: list[str] = field(default_factory=list)
+
+    algorithm: ClassVar[str] = ""  # the algorithm a subclass trains, as its run folders name it
+    # A subclass's dotted fields that, like RESUME_OVERRIDES, change how it runs and not what it trains.
+    resume_overrides: ClassVar[tuple[str, ...]] = ()
+    # The dotted fields `--sweep` may vary (offrl/sweep.py): floats that the algorithm reads as arrays, never in
+    # shapes or Python control flow; () for an algorithm without sweeps.
+    sweepable: ClassVar[tuple[str, ...]] = ()
+    # Why a field or a whole section cannot be swept, where its type alone does not say (offrl.sweep.refusal).
+    sweep_refusals: ClassVar[dict[str, str]] = {}
+
+    def validate(self) -> None:
+        for name in ("num_seeds", "num_epochs", "updates_per_epoch", "scan_unroll", "eval_every", "eval_episodes"):
+            at_least(self, name, 1)
+        at_least(self, "num_devices", 0)
+        if not (math.isfinite(self.time_limit_minutes) and self.time_limit_minutes >= 0):
+            raise FieldError("time_limit_minutes", f"must be 0 (no limit) or more, got {self.time_limit_minutes!r}")
+        one_of(self, "wandb_mode", WANDB_MODES)
+        one_of(self, "seed_loop", SEED_LOOP_MODES)
+        if any(sep and sep in self.run_name for sep in ("/", "\\", os.sep, os.altsep)) or self.run_name in (".", ".."):
+            raise FieldError("run_name", f"must be a folder name without path separators (the folder is made in "
+                                         f"output_dir), got {self.run_name!r}")
+        if self.env:
+            try:
+                env_spec(self.env)
+            except ValueError as error:
+                raise FieldError("env", str(error).removeprefix("unknown environment ")) from None
+        if self.dataset.startswith("minari:"):
+            if not self.dataset.removeprefix("minari:"):
+                raise FieldError("dataset", "'minari:' needs a dataset id after the colon, e.g. "
+                                            "'minari:mujoco/hopper/medium-v0'")
+        elif self.dataset and not (self.dataset_path and self.env):  # the name tells the environment
+            try:
+                parse_dataset_name(self.dataset)
+            except ValueError as error:
+                raise FieldError("dataset", str(error).removeprefix("unknown dataset name ")) from None
+
+
+def at_least(obj, name: str, low) -> None:
+    value = getattr(obj, name)
+    if not value >= low:
+        raise FieldError(name, f"must be at least {low}, got {value!r}")
+
+
+def in_range(obj, name: str, low, high, low_open: bool = False, high_open: bool = False) -> None:
+    """low <= value <= high, with open ends where asked: "(0, 1]" is in_range(obj, name, 0, 1, low_open=True)."""
+    value = getattr(obj, name)
+    ok = (value > low if low_open else value >= low) and (value < high if high_open else value <= high)
+    if not ok:
+        interval = f"{'(' if low_open else '['}{low:g}, {high:g}{')' if high_open else ']'}"
+        raise FieldError(name, f"must be in {interval}, got {value!r}")
+
+
+def positive_finite(obj, *names: str) -> None:
+    """Learning rates and other scales: finite and above 0."""
+    for name in names:
+        value = getattr(obj, name)
+        if not (math.isfinite(value) and value > 0):
+            raise FieldError(name, f"must be a finite number above 0, got {value!r}")
+
+
+def one_of(obj, name: str, choices) -> None:
+    value = getattr(obj, name)
+    if value not in choices:
+        raise FieldError(name, f"must be one of {', '.join(map(repr, choices))}, got {value!r}")
+
+
+def check_td_learning(p, learning_rates: tuple[str, ...], width_fields: tuple[str, ...] = ("hidden_dim",
+                                                                                            "num_layers")) -> None:
+    """The checks every actor-critic's params share: finite positive learning rates, sizes of at least 1, gamma
+    and the Polyak rate tau in (0, 1]."""
+    positive_finite(p, *learning_rates)
+    for name in (*width_fields, "batch_size"):
+        at_least(p, name, 1)
+    in_range(p, "gamma", 0, 1, low_open=True)
+    in_range(p, "tau", 0, 1, low_open=True)
