@@ -1,20 +1,8 @@
-"""The world-model cache: a trained model saved in a folder named by what it depends on, and loaded back.
+"""The world-model cache: a trained model saved in <cache_dir>/<env>-<fingerprint>/ and loaded back.
 
-    <cache_dir>/<env>-<fingerprint>/model.msgpack   the frozen WorldModel (flax msgpack)
-                                    spec.json       its WorldModelSpec, without the LSTM schedule
-                                    report.json     stage 1's report of this model
-                                    manifest.json   the format and the sha256 of the three files, written last
-
-The fingerprint (`fingerprint`) hashes the world-model settings (all but NOT_FINGERPRINTED, which do not change the
-model, and DATA_LOCATIONS, which only say where the data are), the environment, the content of the data the
-model trains on (`data_digest`: a sha256 over the merged arrays' names, dtypes, shapes and bytes) and the entry
-FORMAT. So the same data read from another path or on another machine hit the cache, a rewritten file with the
-same arrays too, and one changed value does not. The LSTM schedule is no part of the model (world_model/lstm.py):
-an entry stores none and is loaded to run on the schedule of the config that looks it up.
-
-Every file is written atomically (offrl.run_dir.write_atomic) and the manifest last, so a folder with a manifest
-holds a whole entry; `load` checks every file against it. A damaged entry is a CacheError naming the file, never
-retrained on its own: corruption should be seen, not hidden behind minutes of silent training.
+The fingerprint covers the settings, environment, data content and FORMAT, not data paths or the LSTM schedule.
+The manifest (sha256 of model.msgpack, spec.json, report.json) is written last, so a folder with one holds a whole
+entry; a damaged entry is a CacheError naming the file, never silently retrained.
 """
 
 from __future__ import annotations
@@ -35,14 +23,11 @@ from world_model.dynamics import DynamicsSpec
 from world_model.lstm import resolve_schedule
 from world_model.model import WorldModel, WorldModelSpec, initial_world_model
 
-# In the fingerprint, so an entry of an earlier format (1: no manifest; 2: per-cell LSTM parameters possible) sits in
-# a folder no lookup names: a miss, and stage 1 trains anew.
+# In the fingerprint, so an entry of an earlier format is a miss.
 FORMAT = 3
 ENTRY_FILES = ("model.msgpack", "spec.json", "report.json")
 MANIFEST = "manifest.json"
-# Settings that do not change the trained model: where it is cached, and the order of the LSTM's operations.
 NOT_FINGERPRINTED = ("cache_dir", "lstm_schedule")
-# Where the training data are found: the key holds the data's content instead (`data_digest`).
 DATA_LOCATIONS = ("datasets", "dataset_paths")
 
 
@@ -61,27 +46,21 @@ def data_digest(arrays: dict) -> str:
 
 
 def fingerprint(wm, digest: str, env: str) -> str:
-    """What a cached model depends on: its settings (a `WorldModelConfig`, less NOT_FINGERPRINTED and
-    DATA_LOCATIONS), its environment and the content of its training data (`data_digest` of the merged arrays)."""
     settings = {k: v for k, v in dataclasses.asdict(wm).items() if k not in NOT_FINGERPRINTED + DATA_LOCATIONS}
     blob = json.dumps({"format": FORMAT, "env": env, "settings": settings, "data": digest}, sort_keys=True)
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
 
 def lookup(wm, digest: str, env: str) -> tuple[Path, tuple[WorldModel, WorldModelSpec, dict] | None]:
-    """The cache folder of a model with the settings `wm` (a `WorldModelConfig`) trained on data of this digest in
-    this environment, and that model, its spec (on `wm`'s resolved LSTM schedule) and report when the folder holds
-    one (None when not)."""
+    """The cache folder for these settings and data, and its (model, spec, report), or None on a miss."""
     folder = Path(wm.cache_dir).expanduser() / f"{env}-{fingerprint(wm, digest, env)}"
-    # No manifest is a miss: it is written last, so its absence means no save finished here and nothing is lost.
     if not (folder / MANIFEST).exists():
         return folder, None
     return folder, load(folder, resolve_schedule(wm.lstm_schedule))
 
 
 def check_writable(folder: Path) -> None:
-    """`folder` can be made and written to (a file made and removed there), else a CacheError: checked before
-    training, so a model is never trained that cannot be kept."""
+    """A CacheError unless `folder` can be written: checked before training a model that could not be kept."""
     try:
         folder.mkdir(parents=True, exist_ok=True)
         with tempfile.TemporaryFile(dir=folder):
@@ -93,7 +72,6 @@ def check_writable(folder: Path) -> None:
 
 
 def entry_files(wm: WorldModel, spec: WorldModelSpec, report: dict) -> dict[str, bytes]:
-    """The bytes of an entry's files (ENTRY_FILES), the manifest aside."""
     raw = dataclasses.asdict(spec)
     raw["dynamics"].pop("lstm_schedule")
     return {"model.msgpack": flax.serialization.msgpack_serialize(flax.serialization.to_state_dict(wm)),
@@ -106,7 +84,6 @@ def manifest(files: dict[str, bytes]) -> bytes:
 
 
 def save(folder: Path, wm: WorldModel, spec: WorldModelSpec, report: dict) -> None:
-    """Every file atomically and the manifest last: a folder with a manifest holds a whole entry."""
     folder.mkdir(parents=True, exist_ok=True)
     (folder / MANIFEST).unlink(missing_ok=True)  # an overwrite cut short is then a miss, not a checksum error
     files = entry_files(wm, spec, report)
@@ -121,8 +98,7 @@ def damaged(path: Path, what: str) -> CacheError:
 
 
 def verified_files(folder: Path) -> dict[str, bytes]:
-    """The bytes of the entry's files, each checked against the manifest's sha256; a CacheError naming the file
-    that is missing, changed or truncated."""
+    """The bytes of the entry's files, each checked against the manifest's sha256."""
     path = folder / MANIFEST
     try:
         held = json.loads(path.read_bytes())
@@ -152,7 +128,7 @@ def spec_from_json(data: bytes, lstm_schedule: str) -> WorldModelSpec:
 
 def model_from_msgpack(spec: WorldModelSpec, data: bytes) -> WorldModel:
     state = flax.serialization.msgpack_restore(data)
-    # Only the template's structure is read: traced (eval_shape), not computed, it costs no initialisation.
+    # Only the template's structure is read, so eval_shape spares the initialisation.
     return flax.serialization.from_state_dict(jax.eval_shape(lambda: initial_world_model(spec)), state)
 
 
@@ -166,8 +142,7 @@ def decoded(path: Path, decode, data: bytes):
 
 
 def load(folder: Path, lstm_schedule: str = "layers") -> tuple[WorldModel, WorldModelSpec, dict]:
-    """The model saved in `folder`, its spec set to run the LSTM on `lstm_schedule`, and its report, every file
-    verified against the manifest (`verified_files`)."""
+    """The verified entry in `folder`, its spec set to run the LSTM on `lstm_schedule`."""
     folder = Path(folder)
     files = verified_files(folder)
     spec = decoded(folder / "spec.json", lambda data: spec_from_json(data, lstm_schedule), files["spec.json"])

@@ -1,25 +1,8 @@
 """The simulator: an LSTM history encoder followed by a GRU refinement module (MoReBRAC's stage 1).
 
-One step maps a window of the previous n normalised states with their actions (the last one the current action
-a_t) to the next state, as a normalised delta, and the reward:
-
-    enc_t          = LSTM_10 layers x 128 ([s, a, pad]_{t-n+1..t})[last]          history encoder
-    coarse_t       = W enc_t                                                     its own (delta, reward) guess
-    h_t            = GRU_512(h_{t-1}, [dropout(enc_t), coarse_t])                 refinement, state carried
-    (delta, r)_t   = coarse_t + MLP_dropout(h_t)                                  across the horizon's steps
-
-Dropout sits on the encoder's output and inside the refinement head, so MC-dropout passes reuse one LSTM pass.
-The encoder is split into the first n - 1 window positions (`prefix`) and the last one (`last`), so perturbing
-only the current state and action (the sensitivity check's "last" scope) re-runs 10 LSTM cells instead of 100;
-its default "window" scope perturbs every position and re-runs the whole encoder (`encode`). The GRU state
-starts at zero at the first step of every training window and of every synthetic rollout, and is carried across
-the horizon's autoregressive steps.
-
-The encoder is `world_model.lstm.StackedLSTM`; `DynamicsSpec.lstm_schedule` picks the order its cells run in
-(world_model/lstm.py says what the two orders are and why they give the same model).
-
-With `refinement=False` (MORE's simulator) there is no GRU: the same head reads [dropout(enc_t), coarse_t]
-directly, so the model is the LSTM encoder with an MLP head, and no state is carried between steps.
+One step maps a window of n normalised states and actions (the last action a_t) to a normalised next-state delta
+and reward. The GRU state starts at zero at every training window and rollout and is carried across steps; dropout
+sits after the encoder, so MC-dropout passes reuse one LSTM pass. `refinement=False` (MORE's simulator) drops the GRU.
 """
 
 from __future__ import annotations
@@ -79,8 +62,7 @@ class Dynamics(nn.Module):
         return out
 
     def encode(self, states, actions, pad):
-        """The encoding of whole windows [*batch, n, ...]: all n positions in one `window` (on the wavefront, one
-        diagonal sweep instead of prefix + last)."""
+        """The encoding of whole windows [*batch, n, ...] in one `window` (one sweep on the wavefront)."""
         return self.lstm.window(jnp.concatenate([states, actions, pad[..., None]], -1)).h[-1]
 
     def refine(self, hidden, enc, deterministic: bool = True) -> Prediction:
@@ -127,8 +109,7 @@ def shift_window(states, actions, pad, next_state, next_action):
 def init_dynamics(spec: DynamicsSpec, key: jax.Array):
     model = Dynamics(spec)
     n = spec.history
-    # Jitted: one compiled program instead of many small eager ones (the wavefront's per-diagonal shapes differ);
-    # the same parameters.
+    # Jitted: one compiled program instead of many small eager ones; the same parameters.
     params = jax.jit(model.init)({"params": key}, jnp.zeros((1, n, spec.obs_dim)), jnp.zeros((1, n, spec.action_dim)),
                                  jnp.zeros((1, n)), zero_hidden(spec, (1,)))
     return model, params

@@ -1,32 +1,9 @@
 """The world model's history encoder: L stacked LSTM layers with stacked parameters (`StackedLSTM`).
 
-The cells compute Flax's `OptimizedLSTMCell` (gates i, f, g, o; the bias on the recurrent side; lecun-normal input
-and per-gate orthogonal recurrent kernels, zero biases), with every layer's parameters in stacked arrays.
-
-Cell (layer l, position t) needs only (l - 1, t), its input, and (l, t - 1), its recurrent state, so the cells can
-run in two orders, the schedules of LSTM_SCHEDULES (`DynamicsSpec.lstm_schedule`, configured as
-`world_model.lstm_schedule`). Both compute the same function of the same parameters, up to float32 rounding: the
-schedule changes the speed, never the model. It is therefore no part of a trained model: the cache key leaves it
-out, a cached model stores none and runs on the schedule of the current config (world_model/cache.py).
-
-    "layers"      position by position, all layers for each position in turn, each cell its own input and
-                  recurrent matmuls: the order of a loop of `OptimizedLSTMCell`s. `window` over T positions runs
-                  T * L dependent cells (100 for a whole window at the defaults), `step` L.
-    "wavefront"   on diagonals: every cell with the same l + t runs at once, so `window` over T positions takes
-                  T + L - 1 sequential steps (19 for a whole window) instead of T * L, each one batched matmul over
-                  the layers active on that diagonal (a static slice of the stacked parameters) plus the input
-                  matmul of the layers above the first; layer 0's input projection for all positions is one matmul
-                  up front. `step` is a chain of L cells that cannot overlap; it computes the recurrent products of
-                  all layers (which do not depend on the new input) in one batched matmul first, so only the input
-                  matmuls are sequential.
-
-The wavefront is meant for GPUs: there the per-cell encoder is latency-bound (100 tiny dependent matmul pairs, each
-a kernel launch), and stage-1 training runs it `horizon` times per step plus its backward pass, so its time should
-follow the number of sequential steps and kernels rather than the FLOPs, which are the same. A CPU is not
-latency-bound in this way, and there the fewer, larger operations of the wavefront do not pay for themselves.
-Hence configs default to "auto" (`resolve_schedule`): "layers" on a CPU, "wavefront" elsewhere.
-`bench/stage1_step.py` and `bench/lstm_wavefront.py` compare the two on any device; docs/benchmarks.md has the
-measurements.
+The cells compute Flax's `OptimizedLSTMCell`, in one of two orders (LSTM_SCHEDULES): "layers", position by position,
+or "wavefront", every cell with the same layer + position at once (T + L - 1 sequential steps instead of T * L).
+Both give the same function of the same parameters up to float32 rounding, so the schedule is no part of a trained
+model and the cache key leaves it out; "auto" picks "layers" on a CPU, "wavefront" elsewhere (docs/benchmarks.md).
 """
 
 from __future__ import annotations
@@ -42,16 +19,13 @@ LSTM_SCHEDULES = ("layers", "wavefront")
 
 
 def check_schedule(value, field: str, allow_auto: bool = False) -> None:
-    """A ValueError naming `field` unless `value` is one of LSTM_SCHEDULES (or "auto" where `allow_auto`)."""
     allowed = ("auto", *LSTM_SCHEDULES) if allow_auto else LSTM_SCHEDULES
     if value not in allowed:
         raise ValueError(f"{field} must be one of {', '.join(map(repr, allowed))}, got {value!r}")
 
 
 def resolve_schedule(value: str) -> str:
-    """A config's schedule made concrete: "auto" is "layers" on a CPU and "wavefront" on an accelerator, the
-    faster of the two for a stage-1 training step on each (docs/benchmarks.md). Any other value is returned as
-    is: the config has checked it, and DynamicsSpec checks it again."""
+    """"auto" made concrete: "layers" on a CPU, "wavefront" on an accelerator; other values are returned as is."""
     if value != "auto":
         return value
     return "layers" if jax.default_backend() == "cpu" else "wavefront"
@@ -65,8 +39,7 @@ class LSTMCarry(NamedTuple):
 
 
 def _per_gate_orthogonal(key, shape, dtype=jnp.float32):
-    """[L, H, 4H]: an independent orthogonal [H, H] block per layer and gate, as each of `OptimizedLSTMCell`'s
-    h{i,f,g,o} Dense kernels gets from its own `orthogonal()` initialiser."""
+    """[L, H, 4H]: an independent orthogonal [H, H] block per layer and gate, as `OptimizedLSTMCell` initialises."""
     layers, hidden, gates = shape
     blocks = jax.vmap(lambda k: nn.initializers.orthogonal()(k, (hidden, hidden), dtype))(
         jax.random.split(key, layers * 4))
@@ -74,18 +47,14 @@ def _per_gate_orthogonal(key, shape, dtype=jnp.float32):
 
 
 def _cell(pre, c):
-    """`OptimizedLSTMCell`'s update from the pre-activations [..., 4H] (gates i, f, g, o) and the memory."""
     i, f, g, o = jnp.split(pre, 4, -1)
     c = nn.sigmoid(f) * c + nn.sigmoid(i) * jnp.tanh(g)
     return c, nn.sigmoid(o) * jnp.tanh(c)
 
 
 class StackedLSTM(nn.Module):
-    """L stacked LSTM layers with stacked parameters; the cells are Flax's `OptimizedLSTMCell`.
-
-    input_kernel [in, 4H] (layer 0), hidden_kernel [L - 1, H, 4H] (the inputs of layers 1..L-1; absent for L = 1),
-    recurrent_kernel [L, H, 4H], bias [L, 4H] (on the recurrent side); the four gates i, f, g, o side by side in the
-    last axis. `schedule` ("layers" or "wavefront") is the order of the cells (module docstring)."""
+    """input_kernel [in, 4H] (layer 0), hidden_kernel [L - 1, H, 4H] (layers 1..L-1; absent for L = 1),
+    recurrent_kernel [L, H, 4H], bias [L, 4H]; gates i, f, g, o side by side in the last axis."""
 
     features: int  # H
     layers: int  # L
@@ -102,7 +71,7 @@ class StackedLSTM(nn.Module):
         self.bias = self.param("bias", nn.initializers.zeros_init(), (L, 4 * H))
 
     def window(self, xs) -> LSTMCarry:
-        """The carries of every layer after running the positions of xs [*batch, T, in] from zero carries."""
+        """The carries of every layer after xs [*batch, T, in], from zero carries."""
         batch, T = xs.shape[:-2], xs.shape[-2]
         L, H = self.layers, self.features
         c = h = jnp.zeros((L, math.prod(batch), H), xs.dtype)
@@ -118,17 +87,14 @@ class StackedLSTM(nn.Module):
         return LSTMCarry(c.reshape(L, *batch, H), h.reshape(L, *batch, H))
 
     def _per_layer(self):
-        """The stacked parameters as per-layer lists (input kernels, recurrent kernels, biases), split once per
-        call: the gradient of a split is one concatenation, where indexing a layer in every cell gives every
-        cell's gradient its own full-size padded add (docs/benchmarks.md has the training-step times of both)."""
+        """The stacked parameters as per-layer lists, split once per call: indexing a layer in every cell would give
+        every cell's gradient its own full-size padded add."""
         unstack = lambda a: [x[0] for x in jnp.split(a, a.shape[0])]
         hidden = unstack(self.hidden_kernel) if self.layers > 1 else []
         return [self.input_kernel, *hidden], unstack(self.recurrent_kernel), unstack(self.bias)
 
     def _position(self, kernels, x, c: list, h: list) -> tuple[list, list]:
-        """Schedule "layers": one position x [N, in] through the layers one after the other, each cell its own input and
-        recurrent matmuls (the order of a loop of `OptimizedLSTMCell`s); kernels: `_per_layer()`; c, h: the layers'
-        carries [N, H]."""
+        """Schedule "layers": one position x [N, in] through the layers in turn; c, h: per-layer lists of [N, H]."""
         (inputs, recurrent, bias), c, h, out = kernels, list(c), list(h), x
         for layer in range(self.layers):
             pre = jnp.matmul(out, inputs[layer]) + (jnp.matmul(h[layer], recurrent[layer]) + bias[layer])
@@ -137,13 +103,11 @@ class StackedLSTM(nn.Module):
         return c, h
 
     def _wavefront(self, xs, c, h):
-        """Schedule "wavefront": xs [N, T, in] on diagonals l + t = d; c, h: the stacked carries [L, N, H]."""
         T, L = xs.shape[1], self.layers
         x_proj = jnp.matmul(xs, self.input_kernel)  # layer 0, all positions [N, T, 4H]
         for d in range(T + L - 1):
             lo, hi = max(0, d - T + 1), min(L - 1, d) + 1  # active layers lo..hi-1; layer l is at position d - l
-            # h[l] holds (l, d - l - 1): its own previous position (zero before the first); h[l - 1] holds
-            # (l - 1, d - l): this position's input. Both were written on diagonal d - 1 (or never).
+            # h[l] holds (l, d - l - 1), its recurrent state, and h[l - 1] holds (l - 1, d - l), its input.
             pre = jnp.matmul(h[lo:hi], self.recurrent_kernel[lo:hi]) + self.bias[lo:hi, None]
             inputs = [x_proj[None, :, d]] if lo == 0 else []
             if hi > 1:
@@ -161,7 +125,7 @@ class StackedLSTM(nn.Module):
         c_prev, h_prev = (a.reshape(L, -1, H) for a in carry)
         x = x.reshape(-1, x.shape[-1])
         if self.schedule == "wavefront":
-            # The recurrent side does not depend on x: all layers in one batched matmul, only the inputs are a chain.
+            # The recurrent side does not depend on x, so all layers' share is one batched matmul.
             rec = jnp.matmul(h_prev, self.recurrent_kernel) + self.bias[:, None]
             out = jnp.matmul(x, self.input_kernel)
             cs, hs = [], []

@@ -50,8 +50,7 @@ class WorldModel(NamedTuple):
 
 
 def initial_world_model(spec: WorldModelSpec) -> WorldModel:
-    """Freshly initialised weights of `spec`'s sizes (PRNGKey(0)) and zero statistics: the template a saved model is
-    restored into, and a stand-in where only shapes matter (compiling, counting FLOPs)."""
+    """Weights from PRNGKey(0) and zero statistics: the template a saved model is restored into."""
     d, key = spec.dynamics, jax.random.PRNGKey(0)
     zeros = jnp.zeros(d.obs_dim)
     return WorldModel(init_dynamics(d, key)[1], spec.vae_net.init(key, jnp.zeros((1, spec.vae_net.input_dim))),

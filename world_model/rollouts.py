@@ -1,28 +1,8 @@
 """Stage 2: synthetic rollouts of the current policy in the frozen world model, vetted step by step.
 
-`synthesize` runs one synthesis round: B rollouts advance H steps in a `Simulator` (the frozen world model and the
-environment it stands for), as its `RolloutSettings` say. At every step the policy acts (with Gaussian exploration
-noise, clipped), the model predicts, and the candidate transition is vetted (`world_model.vetting`). A rollout
-ends when the VAE score passes E_max (truncation: that step is dropped), when the predicted state is terminal by
-the environment's own rule (hopper, walker2d; kept with done = 1), when a prediction is not finite, or at the
-environment's time limit.
-
-Where rollouts start (`RolloutSettings.start`):
-
-    reset   the paper's algorithm box: trajectories from reset states, a real episode's first state padded as
-            stage 1 pads an episode's start, run until one of the ends above. The B live rollouts (`Rollouts`:
-            windows, GRU states, ages, returns) are carried from round to round like a vector of environments
-            with auto-reset: an ended rollout is replaced by a fresh reset at its next step. A round still vets
-            B x H candidates, while trajectories grow as long as the model allows.
-    window  MBPO-style branches: every round starts B rollouts from uniformly drawn real windows and runs them
-            at most H steps; one that ends idles for the rest of the round.
-
-Everything is one jitted, fixed-shape computation: a [B * H] batch of transitions with a validity mask, per-filter
-counts (also per trajectory age, `age_labels`) and the length and model return of trajectories that ended; no
-host round trips.
-
-States cross two normalisations: the world model's (over all its training datasets) inside the model, the
-policy's (its own dataset's) for actions and for the transitions handed to the agent.
+`synthesize` is one jitted, fixed-shape round: B rollouts advance H steps and every candidate is vetted
+(`world_model.vetting`). A rollout ends past E_max (that step dropped), at a terminal or non-finite prediction, or at
+the time limit. States are world-model-normalised in the model and policy-normalised for the policy and the agent.
 """
 
 from __future__ import annotations
@@ -79,8 +59,7 @@ class VettingSwitches:
 
 @dataclass(frozen=True)
 class RolloutSettings:
-    """How a synthesis round rolls out and vets: hashable (a static value, closed over by jitted code) while the
-    thresholds are numbers; built inside a jitted function, its thresholds may be traced arrays."""
+    """Hashable (jitted code closes over it) while its thresholds are numbers; inside jit they may be traced."""
 
     num_rollouts: int  # B
     horizon: int  # H: steps each rollout advances per round
@@ -96,20 +75,17 @@ class RolloutSettings:
 
     @property
     def age_limit(self) -> int:
-        """The most steps a rollout takes: the time limit from a reset, the round's H steps from a window."""
+        """The most steps a rollout takes."""
         return self.time_limit if self.start == "reset" else self.horizon
 
     @property
     def live_rollouts(self) -> int:
-        """How many rollouts are carried from round to round (`Rollouts.fresh`): all B from resets, none else."""
         return self.num_rollouts if self.start == "reset" else 0
 
 
 @flax.struct.dataclass
 class Simulator:
-    """The frozen simulator: a trained world model with its static spec, and the environment it stands for (whose
-    termination rule ends rollouts). A pytree whose leaves are the model's arrays (spec and env are part of its
-    structure), so jitted functions take it as an argument and do not embed the model as constants."""
+    """The frozen world model and its environment; a pytree, so jitted code takes it as an argument, not constants."""
 
     spec: WorldModelSpec = flax.struct.field(pytree_node=False)
     env: EnvSpec = flax.struct.field(pytree_node=False)
@@ -123,7 +99,6 @@ class SyntheticBatch(NamedTuple):
 
 
 class PolicyView(NamedTuple):
-    """How the rollout calls the agent: act(params, policy-normalised states) and the policy's normaliser."""
 
     act: Callable
     mean: jax.Array
@@ -132,7 +107,7 @@ class PolicyView(NamedTuple):
 
 def candidate_statistics(spec: WorldModelSpec, wm: WorldModel, states, actions, pad, hidden, key,
                          switches: VettingSwitches):
-    """The deterministic prediction and the vetting statistics of candidates whose windows end at (s_t, a_t)."""
+    """The deterministic prediction and the vetting statistics of candidates."""
     model = spec.dynamics_net
     params = wm.dynamics_params
     carries = model.apply(params, states, actions, pad, method=model.prefix)
@@ -157,12 +132,7 @@ def candidate_statistics(spec: WorldModelSpec, wm: WorldModel, states, actions, 
 
 def sensitivity(spec: WorldModelSpec, wm: WorldModel, states, actions, pad, hidden, carries, key,
                 switches: VettingSwitches) -> jax.Array:
-    """The sensitivity statistic of candidates: the variance over K perturbed inputs of the predicted change
-    (next state minus the perturbed current state) or of the predicted next state, averaged over dimensions.
-
-    Scope "window" perturbs the states and actions of every real position of the window (padding stays as it is)
-    and re-runs the whole encoder per perturbation; "last" perturbs only the current state and action and reuses
-    the carries of the first n - 1 positions (`carries`)."""
+    """Variance over K perturbed inputs of the predicted change (or next state); scope "last" reuses `carries`."""
     model, params = spec.dynamics_net, wm.dynamics_params
     k, sigma = switches.perturbations, switches.perturbation_sigma
     k_s, k_a = jax.random.split(key)
@@ -181,8 +151,7 @@ def sensitivity(spec: WorldModelSpec, wm: WorldModel, states, actions, pad, hidd
         next_state = decode(wm.stats, current, model.apply(params, hidden, enc, True, method=model.refine))[0]
         return next_state - current if switches.sensitivity_statistic == "delta" else next_state
 
-    # The window scope re-runs the whole encoder for each perturbation: all K at once would hold K copies of its
-    # activations, which dominates a synthesis round's memory, so they run `perturbation_batch` at a time.
+    # All K at once would hold K copies of the encoder's activations, so they run `perturbation_batch` at a time.
     batch = switches.perturbation_batch
     samples = (jax.vmap(sample)((s_pert, a_pert)) if batch <= 0 or batch >= k else
                jax.lax.map(sample, (s_pert, a_pert), batch_size=batch))
@@ -190,11 +159,8 @@ def sensitivity(spec: WorldModelSpec, wm: WorldModel, states, actions, pad, hidd
 
 
 class Rollouts(NamedTuple):
-    """The live rollouts that reset-start synthesis carries from one round to the next (per seed, [B, ...]), like
-    a vector of environments with auto-reset: each holds its history window (world-model-normalised states, the
-    actions, the padding flags; the last action is the one it takes next), its GRU state, its age (steps taken
-    since its reset) and its model return so far. `ended` marks a rollout to be replaced by a fresh reset before
-    it steps again; a fresh state has every rollout ended, so the first round resets them all."""
+    """Reset-start rollouts [B, ...] carried across rounds like auto-reset environments; the window's last action is
+    the one taken next, and an `ended` rollout is reset before it steps."""
 
     states: jax.Array  # [B, n, obs_dim]
     actions: jax.Array  # [B, n, action_dim]
@@ -206,27 +172,24 @@ class Rollouts(NamedTuple):
 
     @classmethod
     def fresh(cls, d: DynamicsSpec, count: int) -> Rollouts:
-        """`count` rollouts of the simulator `d`, all ended; window starts keep none (count 0): they begin anew
-        every round."""
+        """`count` rollouts, all ended (window starts keep none)."""
         z = lambda *shape: jnp.zeros((count, *shape), jnp.float32)
         return cls(z(d.history, d.obs_dim), z(d.history, d.action_dim), z(d.history), z(d.gru_hidden),
                    jnp.zeros(count, jnp.int32), z(), jnp.ones(count, bool))
 
 
 ROLLOUT_STARTS = ("reset", "window")
-# Lower edges of the trajectory-age buckets that metrics count per (ages 0..4 one by one, then wider): vetting
-# thresholds are calibrated on real windows, so where a long trajectory's candidates start to fail is the question.
+# Lower edges of the age buckets that metrics count per: thresholds are calibrated on real windows only.
 AGE_EDGES = (0, 1, 2, 3, 4, 5, 10, 20, 50, 100, 200, 500)
 
 
 def age_labels(limit: int) -> list[str]:
-    """Names of the age buckets below `limit`: "0" .. "4", "5-9", .., "500-999"."""
+    """Names of the age buckets below `limit`: "0" .. "4", "5-9", ..."""
     edges = [e for e in AGE_EDGES if e < limit] + [limit]
     return [str(lo) if hi - lo == 1 else f"{lo}-{hi - 1}" for lo, hi in itertools.pairwise(edges)]
 
 
 def age_buckets(age: jax.Array, limit: int) -> jax.Array:
-    """One-hot [B, buckets] of each age's bucket (`age_labels(limit)`)."""
     edges = jnp.asarray([e for e in AGE_EDGES if e < limit])
     index = jnp.searchsorted(edges, age, side="right") - 1
     return jax.nn.one_hot(index, len(edges), dtype=jnp.int32)
@@ -234,14 +197,8 @@ def age_buckets(age: jax.Array, limit: int) -> jax.Array:
 
 def synthesize(sim: Simulator, traj: Trajectories, policy: PolicyView, policy_params, key: jax.Array,
                settings: RolloutSettings, rollouts: Rollouts | None = None) -> tuple[SyntheticBatch, Rollouts]:
-    """One synthesis round: B = settings.num_rollouts rollouts advance settings.horizon steps.
-
-    start "reset" (the paper's algorithm box): `rollouts` are the live rollouts of earlier rounds; each goes on
-    from where it stopped, and one that has ended (truncated at E_max, terminal, a non-finite prediction, or the
-    environment's time limit) is replaced at once by a rollout from a reset, a real episode's first state of
-    `traj`, its window padded as stage 1 pads an episode's start. Returns the rollouts as they stand after the
-    round. start "window": every rollout starts anew from a uniformly drawn real window and runs at most H
-    steps; one that ends stays ended for the rest of the round (`rollouts` is not read and returned as given)."""
+    """One synthesis round. Reset starts continue `rollouts` and return them updated; window starts branch from
+    real windows, and `rollouts` is returned as given."""
     spec, wm, env = sim.spec, sim.world_model, sim.env
     num_rollouts, horizon, noise = settings.num_rollouts, settings.horizon, settings.noise
     thresholds, switches = settings.thresholds, settings.switches
@@ -255,7 +212,6 @@ def synthesize(sim: Simulator, traj: Trajectories, policy: PolicyView, policy_pa
         return jnp.clip(a + noise * jax.random.normal(key, a.shape), -1.0, 1.0)
 
     def restart(r: Rollouts, key) -> Rollouts:
-        """Ended rollouts replaced by fresh ones (from episode starts or from any row), the others as they were."""
         k_row, k_act = jax.random.split(key)
         if from_resets:
             t = traj.first_rows[jax.random.randint(k_row, (num_rollouts,), 0, traj.first_rows.shape[0])]
@@ -333,7 +289,7 @@ def synthesize(sim: Simulator, traj: Trajectories, policy: PolicyView, policy_pa
 
 def calibration_statistics(spec: WorldModelSpec, wm: WorldModel, traj: Trajectories, key: jax.Array,
                            switches: VettingSwitches, count: int) -> dict:
-    """The vetting statistics of `count` real windows with their real actions: what quantile thresholds read."""
+    """The vetting statistics of `count` real windows: what quantile thresholds read."""
     k_rows, k_vet = jax.random.split(key)
     t = jax.random.randint(k_rows, (count,), 0, traj.rewards.shape[0])
     states, actions, pad = gather_windows(traj, t, spec.dynamics.history)

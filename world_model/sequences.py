@@ -1,13 +1,7 @@
-"""The world model's data: datasets' flat arrays as trajectories, and windows over them (n past steps of history
-and the next `horizon` real steps), for stage 1's training and stage 2's rollout starts alike.
+"""The world model's data: datasets' flat arrays as trajectories, and history windows over them.
 
-`load_trajectories` reads and merges the files a world model trains on, `trajectory_arrays` is one file's arrays
-in that form, and `make_trajectories` puts them on the device in a state normalisation. The flat arrays are split
-into episodes at terminals, time-outs and the end of every file. Row t of an episode gets the history window
-t - n + 1 .. t. Windows at the start of an episode are padded: positions before the episode's first step repeat
-its first state with a zero action and carry a padding flag of 1, so the model can tell padding from a real
-standing-still history. Training targets for steps t .. t + horizon - 1 are masked where they run past the
-episode's last step. Rollouts gather windows the same way (`gather_windows`).
+Episodes end at terminals, time-outs and the end of every file. Window positions before an episode's first step
+repeat its first state with a zero action and a padding flag of 1, so the model can tell padding from standing still.
 """
 
 from __future__ import annotations
@@ -48,8 +42,8 @@ def episode_bounds(terminals: np.ndarray, timeouts: np.ndarray) -> tuple[np.ndar
 
 
 def next_states_of(arrays: dict) -> tuple[np.ndarray, np.ndarray]:
-    """The true successor of every row and whether it is known. D4RL files store `next_observations`; without
-    them, obs[t + 1] is the successor inside an episode and the last row of an episode has none."""
+    """The true successor of every row, and whether it is known (not for an episode's last row without
+    `next_observations`)."""
     obs = arrays["observations"]
     if "next_observations" in arrays:
         return arrays["next_observations"], np.ones(len(obs), np.float32)
@@ -59,8 +53,7 @@ def next_states_of(arrays: dict) -> tuple[np.ndarray, np.ndarray]:
 
 
 def trajectory_arrays(arrays: dict) -> dict:
-    """One file's flat arrays as `make_trajectories` reads them (its last row ends an episode); `arrays` is left
-    as it was."""
+    """One file's flat arrays as `make_trajectories` reads them; `arrays` is left as it was."""
     next_obs, has_next = next_states_of(arrays)
     part = {k: arrays[k] for k in ("observations", "actions", "rewards", "terminals", "timeouts")}
     part["timeouts"] = part["timeouts"].copy()
@@ -69,8 +62,7 @@ def trajectory_arrays(arrays: dict) -> dict:
 
 
 def load_trajectories(pairs, env: str, loaded: tuple | None = None) -> tuple[dict, EnvSpec, list[str]]:
-    """The flat arrays of several datasets, concatenated (each file's last row ends an episode). `loaded` is
-    `load_arrays`' result for a file the caller has read already: a pair that resolves to that file reuses it."""
+    """The flat arrays of several datasets, concatenated; `loaded` (`load_arrays`' result) is reused for its file."""
     parts, spec, files = [], None, []
     for name, path in pairs:
         if loaded and os.path.realpath(resolve_dataset(name, path, env)[0]) == os.path.realpath(loaded[2]):
@@ -87,7 +79,6 @@ def load_trajectories(pairs, env: str, loaded: tuple | None = None) -> tuple[dic
 
 
 def make_trajectories(arrays: dict, mean: np.ndarray, std: np.ndarray) -> Trajectories:
-    """`trajectory_arrays`-form arrays on the device as float32 Trajectories, states normalised by (mean, std)."""
     start, end = episode_bounds(arrays["terminals"], arrays["timeouts"])
     f32 = lambda x: jnp.asarray(x, jnp.float32)
     return Trajectories(f32((arrays["observations"] - mean) / std), f32(arrays["actions"]),

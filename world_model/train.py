@@ -2,17 +2,7 @@
 
     python -m world_model.train --config configs/hopper_medium.yaml [--world_model.max_epochs 20]
 
-The simulator learns from every dataset the config's `world_model` section lists (hopper random, medium and
-expert by default), so one model serves all runs on that environment. `world_model_for` reads the data once,
-looks the model up in the cache (world_model/cache.py: keyed by the settings and the content of the data), and
-on a miss checks that the cache folder can be written, trains on the arrays that were hashed and saves the result.
-
-Training: sliding windows of `history` steps; `horizon`-step autoregressive rollouts along the real actions (the
-model's own predictions fed back into the window, the GRU state carried, the loss summed over the steps, steps
-past an episode's end masked); MSE on normalised next states and rewards; AdamW with a cosine learning-rate
-schedule and gradient clipping; validation on held-out episodes after every epoch with early stopping on its loss
-(the best parameters are kept). Then the VAE on (s, a) pairs of the same data. The report (JSON) holds the losses
-and the validation R^2 of next states and rewards for every horizon step.
+docs/morebrac.md lists the training choices; the cache is keyed by the settings and the data's content.
 """
 
 import time
@@ -41,13 +31,11 @@ from world_model.vae import vae_loss
 class WorldModelConfig:
     datasets: list[str] = field(default_factory=list)  # D4RL names; empty: the run's own dataset
     dataset_paths: list[str] = field(default_factory=list)  # files or Minari folders, read besides `datasets`
-    # (to train on files only with a config that lists D4RL names: --world_model.datasets '[]')
     history: int = 10  # n
     lstm_layers: int = 10
     lstm_hidden: int = 128
     gru_hidden: int = 512
-    # The order of the LSTM encoder's cells (world_model/lstm.py): "layers" (position by position) or "wavefront"
-    # (diagonals of layer + position); "auto": "layers" on a CPU, "wavefront" on an accelerator.
+    # The order of the LSTM's cells, not part of the model (world_model/lstm.py).
     lstm_schedule: str = "auto"
     refinement: bool = True  # the GRU refinement module; False gives MORE's LSTM-only simulator
     dropout: float = 0.1
@@ -92,8 +80,6 @@ class StageOneConfig(TrainConfig):
     world_model: WorldModelConfig = field(default_factory=WorldModelConfig)
 
 
-# data
-
 def sources(config: TrainConfig, wm: WorldModelConfig) -> list[tuple[str, str]]:
     """(dataset name, dataset path) pairs the world model is trained on."""
     pairs = [(name, "") for name in wm.datasets] + [("", path) for path in wm.dataset_paths]
@@ -116,14 +102,9 @@ def target_stats(traj: Trajectories, rows: np.ndarray) -> DeltaStats:
                       jnp.asarray(rewards.mean()), jnp.asarray(rewards.std() + 1e-6))
 
 
-# dynamics training
-
 def multistep(spec: WorldModelSpec, params, traj: Trajectories, stats: DeltaStats, t, horizon: int, key=None):
-    """Autoregressive predictions along the real actions from rows t, stacked over the horizon [H, B, ...]:
-    (next states, rewards, valid masks, target rows).
-
-    Step h predicts row t + h's successor from a window whose positions after row t hold the model's own
-    predictions. A step is valid while t + h is inside t's episode and has a known successor."""
+    """(next states, rewards, valid masks, target rows) [H, B, ...] of autoregressive predictions along the real
+    actions from rows t; step h is valid while row t + h is in t's episode and has a known successor."""
     model = spec.dynamics_net
     n_rows = traj.rewards.shape[0]
     states, actions, pad = gather_windows(traj, t, spec.dynamics.history)
@@ -145,8 +126,7 @@ def multistep(spec: WorldModelSpec, params, traj: Trajectories, stats: DeltaStat
 
 
 def dynamics_loss(spec, params, traj, stats, t, horizon, key):
-    """Sum over the horizon of masked MSE on next states (in delta-std units) and normalised rewards, divided
-    by the number of valid first steps."""
+    """Masked MSE of next states (in delta-std units) and rewards, summed over the horizon, per valid window."""
     next_state, reward, valid, row = multistep(spec, params, traj, stats, t, horizon, key)
     state_err = jnp.mean(((next_state - traj.next_states[row]) / stats.delta_std) ** 2, -1)
     reward_err = ((reward - traj.rewards[row]) / stats.reward_std) ** 2
@@ -154,8 +134,7 @@ def dynamics_loss(spec, params, traj, stats, t, horizon, key):
 
 
 def r2_per_step(spec, params, traj, stats, t, horizon) -> dict:
-    """Validation R^2 of next states (averaged over dimensions) and of rewards, per horizon step; NaN for a step
-    that no window reaches (no held-out rows, or episodes too short), where the formula would give 1."""
+    """Validation R^2 of next states and rewards per horizon step; NaN for a step that no window reaches."""
     report = {"r2_state": [], "r2_reward": [], "mse_state": []}
     outputs = jax.device_get(jax.jit(lambda *a: multistep(spec, *a, horizon))(params, traj, stats, t))
     next_states, rewards = np.asarray(traj.next_states), np.asarray(traj.rewards)
@@ -177,21 +156,17 @@ def r2_per_step(spec, params, traj, stats, t, horizon) -> dict:
 
 
 def dynamics_spec(cfg: WorldModelConfig, obs_dim: int, action_dim: int) -> DynamicsSpec:
-    """The dynamics network's sizes and schedule from the config."""
     return DynamicsSpec(obs_dim, action_dim, cfg.history, cfg.lstm_layers, cfg.lstm_hidden, cfg.gru_hidden,
                         cfg.dropout, cfg.refinement, resolve_schedule(cfg.lstm_schedule))
 
 
 def dynamics_optimizer(cfg: WorldModelConfig) -> optax.GradientTransformation:
-    """AdamW on a cosine schedule over the whole training (max_epochs x steps_per_epoch), gradients clipped."""
     schedule = optax.cosine_decay_schedule(cfg.lr, cfg.max_epochs * cfg.steps_per_epoch)
     return optax.chain(optax.clip_by_global_norm(cfg.grad_clip), optax.adamw(schedule, weight_decay=cfg.weight_decay))
 
 
 def make_dynamics_epoch(cfg: WorldModelConfig, spec: WorldModelSpec, optimizer: optax.GradientTransformation):
-    """The jitted epoch: `steps_per_epoch` updates on windows starting at rows drawn uniformly from `rows`.
-    (params, opt_state, key, traj, stats, rows) -> (params, opt_state, mean loss); the data are arguments, not
-    closed over, so that XLA does not embed them as constants."""
+    """The jitted epoch of `steps_per_epoch` updates; the data are arguments so XLA does not embed them as constants."""
 
     @jax.jit
     def epoch(params, opt_state, key, traj, stats, rows):
@@ -303,9 +278,7 @@ def fit(cfg: WorldModelConfig, arrays: dict, env: EnvSpec, log=print) -> tuple[W
 
 
 def world_model_for(config: TrainConfig, wm_cfg: WorldModelConfig, log=print, loaded: tuple | None = None):
-    """The cached world model for this config's environment and datasets, trained first if needed. The data are
-    read (once) to find the cache entry: `loaded` is `load_arrays`' result for the run's own dataset when the
-    caller has read it, reused if the world model trains on that file too."""
+    """The cached world model for this config, trained first if needed; `loaded` is reused as in load_trajectories."""
     pairs = sources(config, wm_cfg)
     env = config.env or (parse_dataset_name(config.dataset)[0].name if config.dataset and not
                          config.dataset.startswith("minari:") else "")

@@ -1,13 +1,7 @@
-"""A VAE on (s, a) whose negative ELBO p(s, a) scores how far a pair lies from the data manifold.
+"""A VAE on normalised (s, a) whose negative ELBO p(s, a) scores how far a pair lies from the data manifold.
 
-Encoder and decoder have two hidden layers of 750 and a latent of 2 x action_dim. The paper's "U-Net-like skip
-connections" are realised as dense skips that keep the bottleneck: every encoder layer also sees the input, every
-decoder layer also sees the latent. (Skips from encoder activations into the decoder, as in a U-Net proper, would
-let the decoder copy its input past the latent, and every pair, on the manifold or not, would reconstruct well.)
-
-    p(s, a) = ||x - dec(mu(x))||^2 + kl_weight * KL(q(z | x) || N(0, I)),   x = [s, a] normalised
-
-scored at the posterior mean, so that the score is deterministic; training uses the reparameterised sample.
+"U-Net-like skips" are dense skips that keep the bottleneck (input into every encoder layer, latent into every
+decoder layer), so the decoder cannot copy its input past the latent. p is scored at the posterior mean.
 """
 
 from __future__ import annotations
@@ -60,6 +54,6 @@ def vae_loss(model: VAE, params, x, key, kl_weight: float):
 
 
 def negative_elbo(model: VAE, params, x, kl_weight: float):
-    """p(s, a): reconstruction error at the posterior mean plus the weighted KL (see the module docstring)."""
+    """p(s, a): reconstruction error at the posterior mean plus the weighted KL."""
     recon, mu, log_std = model.apply(params, x)
     return jnp.sum((recon - x) ** 2, axis=-1) + kl_weight * kl_to_standard_normal(mu, log_std)
