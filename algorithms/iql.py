@@ -2,37 +2,11 @@
 
     python algorithms/iql.py --config configs/hopper_medium.yaml [--num_seeds 5] [--iql.iql_deterministic true]
 
-Three fits from the dataset's own actions, never querying the policy off-data:
-    V:     expectile regression, L_V = E[|tau - 1(u < 0)| u^2], u = min_i Q'_i(s, a) - V(s)  (tau: `iql_tau`)
-    Q:     L_Q = mean_i E[(r + gamma (1 - done) V(s') - Q_i(s, a))^2] for both critics
-    actor: advantage-weighted regression, L_pi = E[w (-log pi(a | s))], w = min(exp(beta (Q'(s, a) - V(s))), 100)
-           (`beta` the inverse temperature; the deterministic variant uses w ||pi(s) - a||^2 instead)
-then a Polyak update of the Q target. Evaluation acts with the actor's mean, tanh(MLP(s)).
-
-Defaults are CORL's PyTorch IQL (corl-team/CORL, algorithms/offline/iql.py, and its Gym configs
-configs/offline/iql/<env>/<dataset>_v2.yaml): iql_tau 0.7, beta 3.0, Polyak tau 0.005, gamma 0.99, batch 256, Adam
-3e-4 for V, Q and the actor, the actor's learning rate cosine-annealed to 0 over all updates (num_epochs x
-updates_per_epoch, 1M by default), two 256-unit ReLU hidden layers everywhere, a Gaussian actor with a tanh mean
-and a state-independent log std (clipped to [-20, 2]), normalised states and raw rewards. CORL's per-dataset
-exceptions are config fields, set in the dataset's YAML: hopper-medium and hopper-medium-replay use the
-deterministic actor (`iql_deterministic: true`), rewards scaled by 1000 / (max - min episode return)
-(`normalize_reward: true`) and Polyak tau 0.001 (`tau: 0.001`); hopper-medium-expert uses `beta: 6.0` and
-`iql_tau: 0.5`. Every other Gym dataset keeps the defaults. tests/test_corl_settings.py checks all 18 datasets.
-
-Choices:
-- Update order is CORL's, and so are the networks each loss reads: V(s') for the Q target and V(s) in the
-  advantage are the V network *before* this step's V update, and the advantage uses the Q target before this
-  step's Polyak update (CORL computes both before its optimiser steps). The three losses therefore read only the
-  step's starting state; the Polyak update comes last.
-- Networks use PyTorch's default nn.Linear initialisation (kernel and bias uniform in +-1/sqrt(fan_in)), as CORL's
-  IQL does (offrl.networks with torch_init, not its CORL-JAX default); the actor's initial log std is 0.
-- The reward scale (where `normalize_reward` is on) uses `Dataset.episode_returns`: episodes end at the file's
-  terminal or time-out flags, the time-out step's reward counts, and a cut final episode counts too. CORL's
-  return_reward_range instead splits D4RL's qlearning_dataset (time-out steps already dropped) at terminals or
-  every 1000 transitions, so after a time-out its episodes are shifted by a step or more into the next one, and it
-  leaves out the unfinished last episode. The extremes then differ by a few steps' rewards, or by more when the cut
-  last episode is the extreme one. The scale is written to the run's extra.json.
-- The actor's dropout (CORL's `actor_dropout`, None in every locomotion config) is left out.
+Defaults are CORL's PyTorch IQL (algorithms/offline/iql.py) and its Gym configs; the per-dataset exceptions (the
+hopper datasets') are set in configs/<env>_<dataset>.yaml, and tests/test_corl_settings.py checks all 18 datasets.
+As in CORL, all three losses read the step's starting networks, and the Q target's Polyak update comes last.
+The reward scale counts episodes at the file's terminal or time-out flags, which after a time-out can differ by a
+step from CORL's return_reward_range (docs/baselines.md). CORL's actor dropout (unused in locomotion) is left out.
 """
 
 from dataclasses import dataclass, field
@@ -85,17 +59,15 @@ class IQLParams:
 @dataclass
 class IQLConfig(TrainConfig):
     algorithm: ClassVar[str] = "iql"  # what its run folders hold (run.json)
-    # the floats a sweep may vary (offrl/sweep.py): none is in a shape or in Python control flow
+    # floats a sweep may vary: none may be in a shape or in Python control flow
     sweepable: ClassVar[tuple[str, ...]] = tuple(f"iql.{name}" for name in (
         "actor_lr", "critic_lr", "value_lr", "gamma", "tau", "iql_tau", "beta", "max_weight"))
-    normalize_states: bool = True  # CORL's IQL normalises states (normalize: true in every Gym config)
+    normalize_states: bool = True  # CORL's IQL normalises states
     iql: IQLParams = field(default_factory=IQLParams)
 
 
-# networks
 class IQLActor(nn.Module):
-    """CORL's GaussianPolicy: mean tanh(MLP(s)) and a learnable state-independent log std clipped to [-20, 2].
-    With `deterministic` there is no log std (CORL's DeterministicPolicy); either way it returns (mean, log_std)."""
+    """CORL's GaussianPolicy: (tanh(MLP(s)), a state-independent log std), the log std None if `deterministic`."""
 
     action_dim: int
     hidden_dims: tuple[int, ...] = (256, 256)
@@ -118,7 +90,6 @@ class ValueNetwork(nn.Module):
         return MLP(self.hidden_dims, 1, torch_init=True)(obs).squeeze(-1)
 
 
-# losses that need no network
 def expectile_loss(diff: jax.Array, expectile: float) -> jax.Array:
     """E[|tau - 1(u < 0)| u^2]: under-estimates (u > 0) weigh tau, over-estimates 1 - tau."""
     weight = jnp.where(diff < 0, 1.0 - expectile, expectile)
@@ -164,7 +135,7 @@ class IQL(NamedTuple):
     actor_opt: optax.GradientTransformation
     critic_opt: optax.GradientTransformation
     value_opt: optax.GradientTransformation
-    actor_schedule: optax.Schedule  # actor learning rate at the actor optimiser's update count
+    actor_schedule: optax.Schedule
     p: IQLParams
 
     @classmethod
@@ -182,7 +153,6 @@ class IQL(NamedTuple):
                         Learner.create(self.critic.init(critic_key, obs, action), self.critic_opt),
                         Learner.create(self.value.init(value_key, obs), self.value_opt), key)
 
-    # losses
     def value_loss(self, value_params, batch: Transitions, target_q: jax.Array):
         """Expectile regression of V(s) on min_i Q'_i(s, a); the advantage Q' - V comes back for the actor."""
         v = self.value.apply(value_params, batch.observations)
@@ -207,7 +177,6 @@ class IQL(NamedTuple):
         loss = jnp.mean(weights * bc)
         return loss, {"actor_loss": loss, "bc_loss": bc.mean()}
 
-    # one update
     def update(self, state: IQLState, batch: Transitions):
         """V, then Q, then the actor, each on the step's starting networks (as CORL), then the Q target."""
         p = self.p

@@ -2,23 +2,9 @@
 
     python algorithms/more.py --config configs/hopper_medium.yaml [--num_seeds 5] [--more.K_pen 2.0]
 
-MORE is the baseline MoReBRAC grew out of, so it runs MoReBRAC's stage 2 loop (`algorithms/morebrac.py`) with
-MORE's parts and defaults:
-
-    simulator       the world model without the GRU refinement: the LSTM history encoder and an MLP head
-                    (`world_model.refinement` is set from `more.gru_refinement`, False), trained and cached like
-                    MoReBRAC's on the config's `world_model` datasets
-    exploration     restrictive: the sensitivity filter (S_t) and the VAE manifold filter (E_t, truncation at
-                    E_max) with MoReBRAC's reward penalty (`world_model.vetting.penalised_reward`); no MC-dropout filter
-    replay          real and synthetic transitions mixed 1:1 in every batch from the first update: no prioritised
-                    part and no offline-only warm-up (MoReBRAC's curriculum)
-    actor-critic    TD3+BC (`algorithms/td3_bc.py`, its `td3_bc` section of the same config file: alpha 2.5,
-                    2 x 256 networks, Adam 3e-4, batch 256) on normalised states, as TD3+BC (MoReBRAC's
-                    ReBRAC trains on raw states); MOREConfig derives from TrainConfig and sets it explicitly
-
-Choices where the adaptation is not spelled out: thresholds, rollout counts and lengths, synthesis cadence and the
-synthetic buffer's size are MoReBRAC's defaults (quantile thresholds calibrated on the training dataset), so the two
-methods differ only in the parts listed above. Every field is in `MOREParams` and can be overridden.
+MoReBRAC's stage 2 loop (`algorithms/morebrac.py`) with MORE's parts: an LSTM-only simulator, the sensitivity and
+manifold filters with the reward penalty, 1:1 real and synthetic batches from the first update, and TD3+BC's
+actor-critic on normalised states; every other default is MoReBRAC's (docs/baselines.md).
 """
 
 import dataclasses
@@ -48,7 +34,7 @@ class MOREParams(MoReBRACParams):
 @dataclass
 class MOREConfig(TrainConfig):
     algorithm: ClassVar[str] = "more"  # what its run folders hold (run.json)
-    normalize_states: bool = True  # TD3+BC's actor-critic, so TD3+BC's normalised states (not MoReBRAC's raw ones)
+    normalize_states: bool = True  # TD3+BC's normalised states (MoReBRAC's are raw)
     td3_bc: TD3BCParams = field(default_factory=TD3BCParams)
     more: MOREParams = field(default_factory=MOREParams)
     world_model: WorldModelConfig = field(default_factory=WorldModelConfig)

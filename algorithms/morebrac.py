@@ -2,28 +2,11 @@
 
     python algorithms/morebrac.py --config configs/walker2d_medium.yaml [--morebrac.use_prb false]
 
-Stage 1 trains (or reuses from its cache) the world model of the config's `world_model` section
-(`world_model/train.py`). Stage 2 is this script: ReBRAC's actor-critic (imported from `algorithms/rebrac.py`,
-with the same per-dataset betas, and like it on raw states unless `--normalize_states true`; the world model
-keeps its own normalisation) learns from a replay buffer of three parts,
-
-    offline    the dataset
-    synthetic  a FIFO ring of vetted synthetic transitions
-    salient    a FIFO ring of the salient synthetic transitions: those whose reward lies in the top or bottom
-               `salient_quantile` of the rewards accepted in their own synthesis round (the prioritised part)
-
-For the first W = `warmup_updates` updates batches are offline only; after that every batch holds exact counts of
-offline / synthetic / salient rows (60 / 30 / 10 % by default) and a synthesis round runs every N =
-`synth_every` updates inside the same jitted scan as the updates: `rollouts` rollouts of the current actor advance
-`rollout_length` steps, vetted by `world_model.rollouts`. With `rollout_start: reset` (the default, the paper's
-algorithm box) they are trajectories from episode starts that live across rounds until E_max truncates them, the
-state is terminal or the time limit is reached (the live rollouts are part of the state, so a checkpoint keeps
-them); `window` starts fresh H-step branches from real windows every round. Seeds are vmapped as in ReBRAC.
-
-Ablations (the paper's table, one flag each): `use_vae` (manifold filter, truncation and with them the penalty),
-`use_mc_dropout`, `use_sensitivity`, `use_reward_penalty`, `use_prb` (false: synthetic data in one uniform buffer,
-batches 60 % offline / 40 % synthetic), `hybrid_sampling` (false: no warm-up, batches uniform over offline and
-synthetic rows together).
+Stage 1 trains (or reuses from its cache) the world model of the config's `world_model` section. Stage 2, this
+script, trains ReBRAC's actor-critic on batches of offline, synthetic and salient (prioritised) rows after W
+offline-only warm-up updates, with a synthesis round every N updates inside the same jitted scan. The live reset
+rollouts are part of the training state, so a checkpoint keeps them. The buffer, the rollouts and the ablation
+flags are described in docs/morebrac.md.
 """
 
 from collections.abc import Callable
@@ -68,8 +51,7 @@ class MoReBRACParams:
     synth_every: int = 1000  # N: updates between synthesis rounds
     rollouts: int = 10_000  # B: rollouts advanced per synthesis round
     rollout_length: int = 5  # H: steps each advances per round
-    rollout_start: str = "reset"  # "reset": trajectories from episode starts, carried across rounds until E_max,
-    # a terminal state or the time limit ends them; "window": H-step branches from uniformly drawn real windows
+    rollout_start: str = "reset"  # "reset": trajectories from episode starts; "window": H-step real-window branches
     exploration_noise: float = 0.1  # std of Gaussian noise on the policy's rollout actions
     synthetic_capacity: int = 1_000_000
     salient_capacity: int = 100_000
@@ -80,14 +62,14 @@ class MoReBRACParams:
     E_t: str = "q0.95"  # manifold threshold on p(s, a): a number or a quantile over real pairs
     E_max: str = "q0.99"  # truncation threshold
     S_t: str = "q0.95"  # sensitivity threshold (variance of the predictions under perturbed inputs)
-    sensitivity_statistic: str = "delta"  # variance of the predicted change; "next_state": of s' (the paper's words)
+    sensitivity_statistic: str = "delta"  # variance of the predicted change; "next_state": of s' (the paper's)
     sensitivity_scope: str = "window"  # perturb the whole window ("window") or the current (s, a) only ("last")
     D_t: str = "q0.95"  # MC-dropout threshold (std of next-state predictions)
     l_p: str = "q0.5"  # penalty onset
     K_pen: float = 1.0  # K: penalty strength
     perturbations: int = 10
     perturbation_sigma: float = 0.01
-    perturbation_batch: int = 5  # perturbations computed at once (0: all): a memory knob, the statistic is the same
+    perturbation_batch: int = 5  # perturbations computed at once (0: all): memory only, the statistic is the same
     mc_passes: int = 3
     calibration_windows: int = 10_000
     use_vae: bool = True
@@ -98,7 +80,7 @@ class MoReBRACParams:
     hybrid_sampling: bool = True
 
     def validate(self) -> None:
-        """Checks of the section alone (MoReBRACConfig.validate checks it against the schedule)."""
+        """Checks of the section alone; MoReBRACConfig.validate checks the schedule."""
         for name in THRESHOLD_FIELDS:
             try:
                 parse_threshold(getattr(self, name))
@@ -127,17 +109,15 @@ THRESHOLD_FIELDS = ("E_t", "E_max", "S_t", "D_t", "l_p")
 @dataclass
 class MoReBRACConfig(TrainConfig):
     algorithm: ClassVar[str] = "morebrac"  # what its run folders hold (run.json)
-    # kernels and memory, not what is trained
-    resume_overrides: ClassVar[tuple[str, ...]] = ("rebrac.fused_critic", "morebrac.perturbation_batch")
-    # What a sweep may vary (offrl/sweep.py): ReBRAC's floats, the vetting's numbers, and the thresholds, which
-    # each setting calibrates on the real data and its members read as arrays (`member_sweep`).
+    resume_overrides: ClassVar[tuple[str, ...]] = ("rebrac.fused_critic", "morebrac.perturbation_batch")  # not trained
+    # thresholds are calibrated per setting and read as per-member arrays (`member_sweep`)
     sweepable: ClassVar[tuple[str, ...]] = REBRAC_SWEEPABLE + tuple(f"morebrac.{name}" for name in (
         "exploration_noise", "salient_quantile", "K_pen", "perturbation_sigma", *THRESHOLD_FIELDS))
     sweep_refusals: ClassVar[dict[str, str]] = {
         "world_model": "the world model is trained (stage 1) once, before the members train",
         **{f"morebrac.{name}": "the batch fractions set the row counts of every batch (shapes)"
            for name in ("offline_fraction", "synthetic_fraction", "salient_fraction")}}
-    normalize_states: bool = False  # the policy sees raw states, as ReBRAC's (the world model normalises its own)
+    normalize_states: bool = False  # raw states, as ReBRAC's (the world model normalises its own)
     rebrac: ReBRACParams = field(default_factory=ReBRACParams)
     morebrac: MoReBRACParams = field(default_factory=MoReBRACParams)
     world_model: WorldModelConfig = field(default_factory=WorldModelConfig)
@@ -150,9 +130,9 @@ class MoReBRACConfig(TrainConfig):
 class MoReBRACData(NamedTuple):
     """Everything the jitted epoch reads, passed as one unbatched argument shared by all seeds."""
 
-    offline: Transitions  # in the policy's state normalisation (none by default), as ReBRAC's
-    trajectories: Trajectories  # the same dataset in the world model's normalisation, for rollout starts
-    simulator: Simulator  # the frozen world model, and the dataset's environment
+    offline: Transitions  # in the policy's state normalisation
+    trajectories: Trajectories  # in the world model's normalisation, for rollout starts
+    simulator: Simulator
 
 
 class MoReBRACState(NamedTuple):
@@ -163,7 +143,7 @@ class MoReBRACState(NamedTuple):
 
 
 def check_schedule_fits(config: TrainConfig, p: MoReBRACParams, name: str, r, section: str) -> None:
-    """The stage-2 schedule's multiples (make_morebrac's), checked when the config is loaded, before stage 1."""
+    """The stage-2 schedule's multiples, checked at load time so that a bad config fails before stage 1."""
     check_multiple(config, section)
     if config.updates_per_epoch % p.synth_every:
         raise FieldError("updates_per_epoch", f"must be a multiple of {name}.synth_every ({p.synth_every}), got "
@@ -178,8 +158,8 @@ def check_schedule_fits(config: TrainConfig, p: MoReBRACParams, name: str, r, se
 
 
 def batch_counts(p: MoReBRACParams, batch_size: int) -> tuple[int, int, int]:
-    """Exact (offline, synthetic, salient) rows per batch (the fractions sum to 1: MoReBRACParams.validate);
-    without the PRB its share goes to synthetic."""
+    """Exact (offline, synthetic, salient) rows per batch (the fractions sum to 1); without the PRB, salient's
+    share goes to synthetic."""
     offline = round(batch_size * p.offline_fraction)
     salient = round(batch_size * p.salient_fraction) if p.use_prb else 0
     return offline, batch_size - offline - salient, salient
@@ -194,7 +174,7 @@ def sample_or_offline(key, buffer: RingBuffer, data: Transitions, shape) -> Tran
 
 def hybrid_batches(key, data: Transitions, state: MoReBRACState, p: MoReBRACParams, groups: int,
                    batch_size: int) -> Transitions:
-    """[groups, batch] transitions with the configured composition (see the module docstring)."""
+    """[groups, batch] transitions with the configured composition."""
     n_off, n_syn, n_sal = batch_counts(p, batch_size)
     k_off, k_syn, k_sal = jax.random.split(key, 3)
     parts = [sample_uniform(k_off, data, (groups, n_off)),
@@ -221,7 +201,7 @@ def salient_mask(rewards: jax.Array, accepted: jax.Array, quantile: float) -> ja
 
 
 def vetting_switches(p: MoReBRACParams, every_check: bool = False) -> VettingSwitches:
-    """The vetting configuration of `p`; `every_check` turns all checks on (for threshold calibration)."""
+    """The vetting of `p`; `every_check` turns all checks on (for threshold calibration)."""
     on = lambda flag: every_check or flag
     return VettingSwitches(on(p.use_vae), on(p.use_sensitivity), on(p.use_mc_dropout),
                            on(p.use_vae and p.use_reward_penalty), p.perturbations, p.perturbation_sigma,
@@ -230,8 +210,7 @@ def vetting_switches(p: MoReBRACParams, every_check: bool = False) -> VettingSwi
 
 
 def rollout_settings(p: MoReBRACParams, thresholds: Thresholds, env: EnvSpec) -> RolloutSettings:
-    """A synthesis round's rollouts and vetting: `p`'s counts, noise, starts and checks with the calibrated
-    thresholds; reset trajectories end at the environment's time limit at the latest."""
+    """A synthesis round's settings; reset trajectories end at the environment's time limit at the latest."""
     return RolloutSettings(p.rollouts, p.rollout_length, p.exploration_noise, thresholds, vetting_switches(p),
                            p.rollout_start, env.max_episode_steps)
 
@@ -239,11 +218,8 @@ def rollout_settings(p: MoReBRACParams, thresholds: Thresholds, env: EnvSpec) ->
 def make_morebrac(config: MoReBRACConfig, env: EnvSpec, thresholds: Thresholds, normalizer: StateNormalizer, *,
                   ac: ActorCritic | None = None, p: MoReBRACParams | None = None,
                   name: str = "morebrac", dynamics: DynamicsSpec | None = None) -> Algorithm:
-    """MoReBRAC's algorithm for a dataset of `env`, whose states the policy sees normalised by `normalizer`, with
-    the vetting thresholds calibrated on it; its epochs read a `MoReBRACData`. `ac` (any ActorCritic, e.g.
-    TD3+BC's) and `p` replace ReBRAC's and the `morebrac` section, which is how MORE (algorithms/more.py) reuses
-    this loop. `dynamics` is the simulator's spec (the live rollouts' shapes), by default the config's
-    `world_model` section's."""
+    """MoReBRAC's algorithm, whose epochs read a `MoReBRACData`; MORE passes its own `ac` and `p`.
+    `dynamics` (the live rollouts' shapes) defaults to the config's `world_model` section's."""
     p = p or config.morebrac
     obs_dim, action_dim = env.obs_dim, env.action_dim
     ac = ac or ActorCritic.create(config.rebrac, action_dim)
@@ -311,14 +287,12 @@ def make_morebrac(config: MoReBRACConfig, env: EnvSpec, thresholds: Thresholds, 
             "synth/candidates": totals["candidates"].astype(jnp.float32),
             "synth/synthetic_fill": state.synthetic.fill.astype(jnp.float32),
             "synth/salient_fill": state.salient.fill.astype(jnp.float32),
-            # Trajectories that ended in this epoch's rounds (by E_max, a terminal state or the time limit; window
-            # starts also end every rollout at the round's end): their length and their return in the model.
+            # trajectories that ended in this epoch's rounds
             "synth/finished_trajectories": totals["finished"].astype(jnp.float32),
             "synth/terminal_share": totals["finished_terminal"] / finished,
             "synth/mean_trajectory_length": totals["finished_length"] / finished,
             "synth/mean_model_return": mean_return,  # 0 (as the length) in an epoch where none ended
             "synth/mean_model_score": jnp.where(totals["finished"] > 0, normalized_score(env, mean_return), 0.0),
-            # the live reset rollouts' mean age at the end of a round (0 for window starts)
             "synth/live_mean_age": totals["live_age_sum"] / (max(live, 1) * rounds),
         }
         for b, label in enumerate(ages):  # per trajectory age: thresholds were calibrated on real windows
@@ -338,8 +312,7 @@ def make_morebrac(config: MoReBRACConfig, env: EnvSpec, thresholds: Thresholds, 
 
 def calibrate_thresholds(p: MoReBRACParams, wm_spec, wm, traj, seed: int,
                          cache: dict | None = None) -> tuple[Thresholds, dict]:
-    """Resolve quantile thresholds on real windows of the training dataset and say what they became. `cache`
-    keeps the statistics of each vetting configuration (a sweep's settings mostly share one)."""
+    """Quantile thresholds resolved on real windows of the training dataset; `cache` keeps each vetting's stats."""
     switches = vetting_switches(p, every_check=True)
     cache = {} if cache is None else cache
     if (switches, p.calibration_windows) not in cache:
@@ -359,8 +332,7 @@ def calibrate_thresholds(p: MoReBRACParams, wm_spec, wm, traj, seed: int,
 
 
 def threshold_warnings(thresholds: Thresholds, stats: dict, p: MoReBRACParams) -> list[str]:
-    """What a threshold that passes no real window (or, for E_max, truncates every one) implies: the filter would
-    reject every synthetic candidate, which no error would show."""
+    """Warnings for thresholds that pass no real window (E_max: truncate every one), which no error would show."""
     passes = {"E_t": (stats["p"], p.use_vae), "S_t": (stats["sensitivity"], p.use_sensitivity),
               "D_t": (stats["mc_std"], p.use_mc_dropout)}
     out = []
@@ -378,8 +350,7 @@ def threshold_warnings(thresholds: Thresholds, stats: dict, p: MoReBRACParams) -
 
 def member_sweep(config: MoReBRACConfig, env: EnvSpec, normalizer: StateNormalizer,
                  thresholds: list[Thresholds], dynamics: DynamicsSpec | None = None) -> Sweep:
-    """The sweep of `config.sweep`, each setting's vetting thresholds (calibrated for it, `thresholds[s]`) and
-    swept numbers per-member arrays that its members' programs read as traced scalars."""
+    """The sweep of `config.sweep`: each setting's thresholds and swept numbers as per-member traced arrays."""
     grid = settings(config)
     per_member = np.repeat(np.array(thresholds, np.float32), config.num_seeds, axis=0)  # [members, 5]
     values = {"fields": member_arrays(config, grid), "thresholds": Thresholds(*per_member.T)}
@@ -393,10 +364,8 @@ def member_sweep(config: MoReBRACConfig, env: EnvSpec, normalizer: StateNormaliz
 
 def run(config: TrainConfig, wm_cfg: WorldModelConfig, p: MoReBRACParams, make_ac: Callable[[int], ActorCritic],
         name: str) -> dict:
-    """Stage 1 (cached), threshold calibration on the training dataset, then stage 2 with the shared loop;
-    `make_ac(action_dim)` builds the actor-critic. A sweep (MoReBRAC's config only) calibrates each setting."""
-    # Read once: the transitions, the calibration windows, and the world model's data (and cache key) if it is one
-    # of the world model's files.
+    """Stage 1 (cached), threshold calibration, then stage 2; a sweep (MoReBRAC's only) calibrates each setting."""
+    # read once: the transitions, the calibration windows, and the world model's data if it is one of its files
     loaded = load_arrays(config.dataset, config.dataset_path, config.env)
     wm, wm_spec, report, folder = world_model_for(config, wm_cfg, loaded=loaded)
     print(f"world model R^2 per horizon step: states {np.round(report['r2_state'], 3).tolist()}, "

@@ -1,19 +1,9 @@
 """ReBRAC: Revisited Behavior-Regularized Actor-Critic (Tarasov et al., 2023), in JAX with vmapped seeds.
 
-TD3+BC with a per-dataset BC weight in the actor (beta1, `actor_bc_coef`) and in the critic target (beta2,
-`critic_bc_coef`), LayerNorm critics, large batches, and the actor's Q term normalised by 1 / mean|Q|. Defaults
-are those of CORL's JAX implementation and its Gym configs (corl-team/CORL algorithms/offline/rebrac.py,
-configs/offline/rebrac/<env>/<dataset>_v2.yaml): Adam 1e-3 for actor and critics, 3 x 256 networks, LayerNorm in
-the two critics and not in the actor, batch 1024, gamma 0.99, tau 5e-3, policy noise 0.2 clipped at 0.5,
-policy_freq 2, normalize_q, 1000 epochs x 1000 updates, raw states (`normalize_states: false` in every Gym config;
-`--normalize_states true` normalises them) and raw rewards. The per-dataset betas are CORL's, in
-configs/<env>_<dataset>.yaml; tests/test_corl_settings.py checks all of these per dataset.
-
     python algorithms/rebrac.py --config configs/walker2d_medium.yaml [--num_seeds 5] [--rebrac.actor_bc_coef 0.1]
 
-The delayed actor update is a scan structure, not a per-step `lax.cond`: one scan step does a full update
-(critic, then actor on the new critic, then both targets) followed by policy_freq - 1 critic-only updates, which
-is CORL's schedule (actor and targets on updates 0, 2, 4, ... of every epoch).
+Defaults are CORL's JAX ReBRAC (algorithms/offline/rebrac.py) and its Gym configs, raw states included; the
+per-dataset betas are in configs/<env>_<dataset>.yaml (tests/test_corl_settings.py checks them).
 """
 
 
@@ -53,8 +43,7 @@ class ReBRACParams:
     actor_bc_coef: float = 1e-3  # beta1
     critic_bc_coef: float = 1e-3  # beta2
     normalize_q: bool = True  # lambda = 1 / mean|Q| in the actor loss
-    # The critics' hidden-to-hidden layers as one Pallas kernel each (offrl/fused.py; interpret mode, slow, off a
-    # GPU): the same values as XLA's kernels, which stay the default until a GPU measures this faster.
+    # the critics' hidden layers as fused Pallas kernels (offrl/fused.py): the same values as XLA's
     fused_critic: bool = False
 
     def validate(self) -> None:
@@ -70,8 +59,7 @@ class ReBRACParams:
             raise FieldError("fused_critic", "needs critic_layer_norm: the fused kernel includes the LayerNorm")
 
 
-# The ReBRAC fields a sweep may vary (offrl/sweep.py): every float of the section, none of them in a shape or in
-# Python control flow.
+# floats a sweep may vary: none may be in a shape or in Python control flow
 REBRAC_SWEEPABLE = tuple(f"rebrac.{name}" for name in ("actor_lr", "critic_lr", "gamma", "tau", "policy_noise",
                                                          "noise_clip", "actor_bc_coef", "critic_bc_coef"))
 
@@ -81,7 +69,7 @@ class ReBRACConfig(TrainConfig):
     algorithm: ClassVar[str] = "rebrac"  # what its run folders hold (run.json)
     sweepable: ClassVar[tuple[str, ...]] = REBRAC_SWEEPABLE
     resume_overrides: ClassVar[tuple[str, ...]] = ("rebrac.fused_critic",)  # kernels, not what is trained
-    normalize_states: bool = False  # raw states, as CORL's ReBRAC (normalize_states: false in every Gym config)
+    normalize_states: bool = False  # raw states, as CORL's ReBRAC
     rebrac: ReBRACParams = field(default_factory=ReBRACParams)
 
     def validate(self) -> None:
@@ -96,9 +84,7 @@ class ReBRACState(NamedTuple):
 
 
 class ActorCritic(NamedTuple):
-    """ReBRAC's networks, optimisers and hyperparameters: the pure update functions close over it.
-
-    TD3+BC (algorithms/td3_bc.py) subclasses it and sets the two class attributes below."""
+    """ReBRAC's networks, optimisers and hyperparameters: the pure update functions close over it."""
 
     actor: DeterministicActor
     critic: CriticEnsemble
@@ -123,7 +109,6 @@ class ActorCritic(NamedTuple):
         critic = Learner.create(self.critic.init(critic_key, obs, action), self.critic_opt)
         return ReBRACState(actor, critic, key)
 
-    # losses
     def target_actions(self, state: ReBRACState, next_observations: jax.Array, key: jax.Array) -> jax.Array:
         """a' = pi'(s') + clipped Gaussian noise, clipped to the action box (TD3's target policy smoothing)."""
         p = self.p
@@ -154,7 +139,6 @@ class ActorCritic(NamedTuple):
         loss = jnp.mean(p.actor_bc_coef * bc_penalty - lmbda * q)
         return loss, {"actor_loss": loss, "bc_mse": bc_penalty.mean(), "lambda": lmbda}
 
-    # updates
     def update_critic(self, state: ReBRACState, batch: Transitions, key: jax.Array):
         target = self.critic_target(state, batch, key)
         grads, info = jax.grad(self.critic_loss, has_aux=True)(state.critic.params, batch, target)
@@ -167,9 +151,7 @@ class ActorCritic(NamedTuple):
         return state._replace(actor=actor, critic=state.critic.update_target(self.p.tau)), info
 
     def update_group(self, state: ReBRACState, batches: Transitions):
-        """policy_freq critic updates, the actor and both targets stepping right after the first of them (CORL's
-        ReBRAC counts updates from 0) or, with `actor_after_last_critic`, the last (CORL's TD3+BC counts from 1);
-        `batches` has a leading policy_freq axis. The logged critic metrics are those of the full update."""
+        """policy_freq critic updates on `batches` [policy_freq, B], the actor and targets after the first (or last)."""
         key, *noise_keys = jax.random.split(state.key, self.p.policy_freq + 1)
         state = state._replace(key=key)
         actor_step = self.p.policy_freq - 1 if self.actor_after_last_critic else 0
@@ -183,7 +165,7 @@ class ActorCritic(NamedTuple):
 
 
 def policy_groups(updates_per_epoch: int, policy_freq: int, section: str) -> int:
-    """The epoch's groups of policy_freq updates (its scan structure); a whole number of them, else a FieldError."""
+    """The epoch's number of policy_freq-update groups; a FieldError unless whole."""
     if updates_per_epoch % policy_freq:
         raise FieldError("updates_per_epoch", f"must be a multiple of {section}.policy_freq ({policy_freq}), got "
                                               f"{updates_per_epoch}")
@@ -195,8 +177,7 @@ def check_multiple(config: TrainConfig, section: str) -> None:
 
 
 def make_epoch(ac: ActorCritic, updates_per_epoch: int, unroll: int = 1):
-    """One seed's epoch: `updates_per_epoch` updates as a scan over groups of policy_freq updates, each group on
-    policy_freq fresh uniform batches."""
+    """One seed's epoch: a scan over groups of policy_freq updates, each on fresh uniform batches."""
     p = ac.p
     groups = policy_groups(updates_per_epoch, p.policy_freq, ac.section)
     return uniform_epoch(ac.update_group, (p.policy_freq, p.batch_size), groups, unroll)

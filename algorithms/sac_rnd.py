@@ -1,61 +1,13 @@
 """SAC-RND: Anti-Exploration by Random Network Distillation (Nikulin et al., ICML 2023), in JAX with vmapped seeds.
 
-Soft Actor-Critic whose actor and critic target are penalised by an RND novelty bonus b(s, a) on state-action
-pairs. A predictor f is fitted to a frozen random prior g on the dataset's (s, a); the bonus is the prediction
-error divided by the running std of that error on the data:
-
-    b(s, a)     = ||f(s, a) - g(s, a)||^2 / std_D(||f - g||^2)
-    actor loss  = E_s,a~pi [alpha log pi(a|s) + beta_actor b(s, a) - min_i Q_i(s, a)]
-    target      = r + gamma (1 - done) (min_i Q'_i(s', a') - alpha log pi(a'|s') - beta_critic b(s', a')), a'~pi(s')
-    alpha loss  = alpha (H_batch - H_target), H_target = -action_dim
-
     python algorithms/sac_rnd.py --config configs/hopper_medium.yaml [--num_seeds 5] [--sac_rnd.actor_beta 25]
 
-RND is trained first, for `rnd_pretrain_epochs` epochs of `updates_per_epoch` updates (the shared loop's warm-up
-epochs), then frozen: SAC epochs read it and never update it, nor its error statistics.
-
-Defaults and where they come from. "Official" is the authors' JAX code (tinkoff-ai/sac-rnd,
-offline_sac/algorithms/sac_rnd.py, networks.py, nn.py, and its per-dataset configs/sac-rnd/<env>/*.yaml); "CORL" is
-the authors' single-file port (tinkoff-ai/CORL, branch howuhh/sac-rnd, algorithms/sac_rnd_jax.py and
-configs/sac_rnd/<env>/<dataset>_v2.yaml). The two agree on every value below.
-- Actor: 3 x 256 ReLU, hidden biases 0.1 and PyTorch-uniform kernels, mean and log-std heads uniform +-1e-3,
-  log-std clipped to [-5, 2] (EDAC's range), tanh-squashed Gaussian. Evaluation acts with tanh(mean).
-- Critics: an ensemble of 2, 3 x 256 ReLU each with LayerNorm after every hidden activation, output uniform +-3e-3
-  (exactly `offrl.networks.CriticEnsemble` with layer_norm). The target starts equal to the critic; Polyak tau 5e-3
-  after every critic step.
-- Temperature: alpha = exp(log_alpha), log_alpha starting at 0 (alpha = 1), target entropy -action_dim; the loss is
-  alpha (not log alpha) times (H - H_target) with H the actor step's batch entropy.
-- RND (official per-dataset configs: rnd_mlp_type torch_bilinear_first, rnd_target_mlp_type film_last,
-  rnd_switch_features true; CORL hard-codes the same): embedding 32, hidden 256, 4 layers each.
-  The predictor's first layer is bilinear in (action, state) (PyTorch's nn.Bilinear), then two ReLU layers and
-  a linear output. The prior is an MLP on the action whose last hidden layer is FiLM-modulated by the state:
-  relu(gamma(s) * W3 h + beta(s)). "Switch features" means the action is the network's feature stream and the
-  state its conditioning; `rnd_switch_features false` swaps them. Every RND layer is PyTorch-uniform in
-  +-1/sqrt(fan_in), biases included. RND inputs are normalised by the dataset's state and action mean and std
-  (std + 1e-8).
-- Bonus normalisation: a running mean/var of the per-sample RND error over every pretraining batch (the parallel
-  update, count starting at 1e-4), frozen with the predictor; the bonus divides by its std, not by the mean.
-- Update order per step (official `update_sac`): actor on the current critic and alpha; alpha on that step's
-  entropy; critic with a' from the *updated* actor and the *pre-update* alpha; then the Polyak target.
-- Learning rates 1e-3 for actor, critic and alpha, 3e-4 for RND; batch 1024; gamma 0.99; 3000 epochs x 1000
-  SAC updates after 1 epoch x 1000 RND updates (official dataclass default rnd_update_epochs is 500, but every
-  official per-dataset config and CORL set 1).
-- beta: per dataset, in configs/<env>_<dataset>.yaml; actor_beta = critic_beta everywhere in Gym. Values from
-  CORL's per-dataset configs (the multi-seed runs of the paper's authors; the official repository's configs leave
-  beta to "the paper appendix"):
-      halfcheetah random 0.1, medium 0.3, medium-replay 0.1, medium-expert 0.1, expert 6, full-replay 3;
-      hopper      random 5,   medium 25,  medium-replay 8,   medium-expert 15,  expert 20, full-replay 3;
-      walker2d    random 1,   medium 8,   medium-replay 8,   medium-expert 25,  expert 4,  full-replay 3.
-
-Choices where the paper or the code leaves room, or where this project differs:
-- `num_epochs` counts the RND epochs too (the shared loop runs warm-up epochs inside `num_epochs`): the default
-  3001 is 1 RND epoch + 3000 SAC epochs = 3M SAC updates. Evaluations (the project's: every `eval_every` epochs)
-  during RND pretraining score the untrained actor.
-- `normalize_states` defaults to False: the official actor and critics see raw states (only RND normalises).
-- Pretraining metrics use the error std after the batch's update (the official logs divide by the std before it,
-  which is 0 on the first step and would trip the shared NaN/inf check).
-- Only the predictor has an optimiser; the official code runs Adam on predictor and prior together, but the prior's
-  gradient is zero (stop_gradient), so its Adam updates are exactly zero: the same computation.
+SAC whose actor loss and critic target are penalised by an RND bonus b(s, a) = ||f(s, a) - g(s, a)||^2 / std_D,
+std_D the running std of that error on the data. RND trains for `rnd_pretrain_epochs` warm-up epochs, then is
+frozen with its error statistics. Defaults follow the authors' JAX code (tinkoff-ai/sac-rnd) and CORL's port
+(branch howuhh/sac-rnd, algorithms/sac_rnd_jax.py), which agree; the per-dataset betas are CORL's, in
+configs/<env>_<dataset>.yaml. `num_epochs` counts the RND epochs too (3001 = 1 + 3000). Only the predictor has an
+optimiser: the official code's Adam on the prior never moves it, the prior's gradient being zero.
 """
 
 from dataclasses import dataclass, field
@@ -98,7 +50,7 @@ class SACRNDParams:
     rnd_hidden_dim: int = 256
     rnd_embedding_dim: int = 32
     rnd_num_layers: int = 3  # hidden layers of predictor (the bilinear one included) and prior
-    rnd_pretrain_epochs: int = 1  # epochs of `updates_per_epoch` RND updates before SAC; RND is frozen after
+    rnd_pretrain_epochs: int = 1  # RND epochs before SAC; RND is frozen after
     rnd_switch_features: bool = True  # action as the feature stream, state as the FiLM / bilinear context
 
     def validate(self) -> None:
@@ -117,7 +69,7 @@ class SACRNDParams:
 class SACRNDConfig(TrainConfig):
     algorithm: ClassVar[str] = "sac_rnd"  # what its run folders hold (run.json)
     num_epochs: int = 3001  # rnd_pretrain_epochs RND epochs + 3000 SAC epochs
-    normalize_states: bool = False  # the official actor and critics see raw states; RND normalises its inputs
+    normalize_states: bool = False  # raw states, as the official actor and critics (RND normalises its own)
     sac_rnd: SACRNDParams = field(default_factory=SACRNDParams)
 
     def validate(self) -> None:
@@ -128,7 +80,6 @@ class SACRNDConfig(TrainConfig):
                                            f"all, got {self.num_epochs}")
 
 
-# networks
 def fan_in_uniform(fan_in: int):
     """PyTorch's nn.Linear / nn.Bilinear default: uniform in +-1/sqrt(fan_in), for kernels and biases alike."""
     return uniform(1.0 / np.sqrt(fan_in))
@@ -139,8 +90,7 @@ def rnd_dense(features: int, fan_in: int) -> nn.Dense:
 
 
 class MeanMLP(nn.Module):
-    """The actor's hidden layers and mean head (Dense_0 .. Dense_n): tanh of its output is the deterministic policy,
-    in the layout `offrl.networks.export_actor` writes."""
+    """The actor's trunk and mean head, in `offrl.networks.export_actor`'s layout: tanh(mean) is the policy."""
 
     action_dim: int
     hidden_dims: tuple[int, ...]
@@ -227,7 +177,6 @@ class RNDPrior(nn.Module):
         return rnd_dense(self.embedding_dim, self.hidden_dim)(x)
 
 
-# state
 class InputMoments(NamedTuple):
     """The dataset's state and action mean and std, which RND normalises its inputs by (official: std + 1e-8)."""
 
@@ -327,7 +276,6 @@ class SACRND(NamedTuple):
     def sample_actions(self, actor_params, obs, key):
         return sample_tanh_gaussian(*self.actor.apply(actor_params, obs), key)
 
-    # RND
     def rnd_streams(self, obs, actions):
         """Normalised (feature, context) for the RND networks: (action, state) when switch_features."""
         obs, actions = self.moments.normalize(obs, actions)
@@ -349,7 +297,8 @@ class SACRND(NamedTuple):
         return errors.mean(), errors
 
     def update_rnd(self, state: SACRNDState, batch: Transitions):
-        """One predictor step on a dataset batch; the batch's errors (before the step) join the running moments."""
+        """One predictor step; the batch's errors (before the step) join the moments, metrics use the std after it
+        (the one before is 0 on the first step)."""
         key, random_key = jax.random.split(state.key)
         rnd = state.rnd
         (loss, errors), grads = jax.value_and_grad(self.rnd_loss, has_aux=True)(rnd.predictor.params,
@@ -362,7 +311,6 @@ class SACRND(NamedTuple):
                 "rnd_random": self.rnd_bonus(rnd, batch.observations, random_actions).mean()}
         return state._replace(rnd=rnd, key=key), info
 
-    # SAC losses
     def actor_loss(self, actor_params, state: SACRNDState, batch: Transitions, key: jax.Array):
         """mean(alpha log pi(a|s) + beta_actor b(s, a) - min_i Q_i(s, a)), a ~ pi(s) reparameterised."""
         actions, log_prob = self.sample_actions(actor_params, batch.observations, key)
@@ -390,7 +338,6 @@ class SACRND(NamedTuple):
         loss = ((q - target[None]) ** 2).mean(1).sum(0)
         return loss, {"critic_loss": loss, "q_min": q.min(0).mean()}
 
-    # SAC update
     def update(self, state: SACRNDState, batch: Transitions):
         """Actor, then alpha on the actor step's entropy, then the critic (a' from the new actor, the old alpha)
         and its Polyak target. RND is only read."""
@@ -409,8 +356,7 @@ class SACRND(NamedTuple):
 
 
 def make_epochs(sr: SACRND, updates_per_epoch: int, unroll: int = 1):
-    """One seed's RND pretraining epoch and SAC epoch, each a scan over `updates_per_epoch` updates, each update on
-    a fresh uniform batch."""
+    """One seed's RND pretraining epoch and SAC epoch, each a scan of updates on fresh uniform batches."""
     return tuple(uniform_epoch(update, (sr.p.batch_size,), updates_per_epoch, unroll)
                  for update in (sr.update_rnd, sr.update))
 

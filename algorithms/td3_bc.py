@@ -2,27 +2,9 @@
 
     python algorithms/td3_bc.py --config configs/hopper_medium.yaml [--num_seeds 5] [--td3_bc.alpha 2.5]
 
-Defaults are those of CORL's PyTorch script (corl-team/CORL algorithms/offline/td3_bc.py), the paper's: alpha
-2.5, Adam 3e-4 for actor and critics, batch 256, gamma 0.99, tau 5e-3, policy noise 0.2 clipped at 0.5, policy_freq
-2, 2 x 256 ReLU networks, normalised states (the shared loader's, std + 1e-3 as CORL), max action 1, and 1M updates
-(the shared 1000 epochs x 1000). CORL's Gym configs (configs/offline/td3_bc/<env>/<dataset>_v2.yaml) set the same
-values for all 18 datasets (alpha 2.5, normalize true, normalize_reward false: rewards are never scaled here), so
-the per-dataset YAML files need no `td3_bc:` section; tests/test_corl_settings.py checks every dataset.
-
-TD3+BC is ReBRAC's actor-critic (algorithms/rebrac.py; ReBRAC is TD3+BC revisited) and reuses all of it (target
-policy smoothing, twin critics, the sum of their MSEs, the delayed actor and Polyak targets as a scan structure,
-the epoch), except:
-
-    actor loss     -lambda mean Q1(s, pi(s)) + mean((pi(s) - a)^2), lambda = sg(alpha / mean|Q1(s, pi(s))|):
-                   the first critic only and an MSE over batch and action dims (CORL's F.mse_loss). ReBRAC:
-                   mean(beta1 ||pi(s) - a||^2 - lambda min_i Q_i), lambda = sg(1 / mean|min_i Q_i|).
-    critic target  r + gamma (1 - done) min(Q1', Q2')(s', a'): no beta2 penalty on the next action.
-    networks       no LayerNorm, 2 hidden layers, PyTorch's default init in every layer (kernel and bias uniform in
-                   +-1/sqrt(fan_in)); ReBRAC: 3 layers, LayerNorm critics, biases 0.1, outputs +-1e-3 / 3e-3.
-    schedule       actor and targets step after the second critic update of each pair (CORL's TD3+BC counts
-                   updates from 1: updates 2, 4, 6, ...), ReBRAC's after the first.
-
-CORL's two critics with two Adams are one two-critic ensemble with one Adam here: Adam is elementwise, so the same.
+Defaults are CORL's (algorithms/offline/td3_bc.py), the same for every Gym dataset (tests/test_corl_settings.py).
+ReBRAC's actor-critic with TD3+BC's actor loss, critic target (no beta2 term), networks (2 layers, no LayerNorm,
+PyTorch init) and schedule (the actor steps after the second critic update of each pair); docs/baselines.md.
 """
 
 from dataclasses import dataclass, field
@@ -54,7 +36,7 @@ class TD3BCParams:
     policy_noise: float = 0.2  # std of the target policy smoothing noise
     noise_clip: float = 0.5
     policy_freq: int = 2  # critic updates per actor (and target) update
-    alpha: float = 2.5  # alpha: lambda = alpha / mean|Q1(s, pi(s))| weighs the Q term against the BC term
+    alpha: float = 2.5  # lambda = alpha / mean|Q1(s, pi(s))| weighs the Q term against the BC term
 
     def validate(self) -> None:
         check_td_learning(self, ("actor_lr", "critic_lr"))
@@ -66,10 +48,10 @@ class TD3BCParams:
 @dataclass
 class TD3BCConfig(TrainConfig):
     algorithm: ClassVar[str] = "td3_bc"  # what its run folders hold (run.json)
-    # the floats a sweep may vary (offrl/sweep.py): none is in a shape or in Python control flow
+    # floats a sweep may vary: none may be in a shape or in Python control flow
     sweepable: ClassVar[tuple[str, ...]] = tuple(f"td3_bc.{name}" for name in (
         "actor_lr", "critic_lr", "gamma", "tau", "policy_noise", "noise_clip", "alpha"))
-    normalize_states: bool = True  # CORL's TD3+BC normalises states (normalize: true in every Gym config)
+    normalize_states: bool = True  # CORL's TD3+BC normalises states
     td3_bc: TD3BCParams = field(default_factory=TD3BCParams)
 
     def validate(self) -> None:
