@@ -3,45 +3,21 @@
     python bench/corl_processes.py --corl_script .corl/rebrac.py [--processes 1 10 30] [--epochs 8] \
         [--updates 1000] [--size 1000000] [--ours] [--out DIR]
 
-CORL's code is never part of this repository. Get its file and pass its path, for example
+CORL's code is never part of this repository; get its file and keep `.corl/` out of commits:
 
     git clone https://github.com/corl-team/CORL && cp CORL/algorithms/offline/rebrac.py .corl/rebrac.py
 
-(or `git --git-dir=<a mirror of CORL> show HEAD:algorithms/offline/rebrac.py > .corl/rebrac.py`). Keep `.corl/`
-out of commits.
+For each N, N copies of the unmodified script start at once (`--train_seed 0..N-1`, CORL's own pyrallis flags).
+Each child gets stub modules first on its PYTHONPATH (see _STUBS): `gym.make` gives random D4RL-format data with
+hopper's shapes (`--size` rows) and one-step episodes, so the script trains its real networks and losses on it;
+`wandb.log` appends `time.perf_counter()` and the epoch to a JSON-lines file per process; `d4rl` has only
+`qlearning_dataset`. A launcher restores `jax.tree_map`, which JAX 0.6 removed; nothing else is patched.
 
-For each N, N copies of the unmodified script start at once (`--train_seed 0..N-1`) with CORL's own pyrallis flags
-`--num_epochs`, `--num_updates_on_epoch`, `--eval_every` and `--eval_episodes`, and we wait for all of them. The
-machines this runs on lack gym, d4rl, mujoco and wandb, so each child gets stub modules first on its PYTHONPATH
-(written into a temporary folder; see _STUBS):
-
-- `gym.make` returns an environment whose `get_dataset()` is a D4RL-format dict of random float32 data with
-  hopper's shapes (11-dim observations, 3-dim actions, `--size` rows, 1% terminals, no timeouts). The script turns
-  it into its replay buffer with its own `qlearning_dataset`, so it trains its real networks with its real losses
-  on that buffer; speed does not depend on the data's values. Its episodes end after one step, so evaluation is
-  cheap.
-- `wandb.log` appends `time.perf_counter()` (CLOCK_MONOTONIC: comparable between processes), the logged epoch and
-  the scalar metrics to one JSON-lines file per process; `wandb.init`, `mark_preempting` and `finish` do nothing.
-  The script calls `wandb.log` once per epoch right after `Metrics.compute()`, which copies the epoch's metrics to
-  the host, so the timestamp follows the end of the epoch's device work.
-- `d4rl` is an empty module with a `qlearning_dataset` like D4RL's (the script imports d4rl but uses its own).
-
-The script runs through a small launcher (runpy, as `__main__`) that restores `jax.tree_map`, an alias of
-`jax.tree_util.tree_map` that the script calls and that JAX removed in 0.6; nothing else is patched.
-
-Timing: a process's updates/s is its timed updates over the time they took, from consecutive per-epoch log
-timestamps. The interval that ends with epoch 0's log (compiling) and any interval with an evaluation inside are
-left out: with `--eval_every` above the number of epochs the script evaluates only after epoch 0 and after the last
-epoch, so the timed epochs are 2 .. E-1 (E - 2 of them; `--epochs` at least 3). "Total" is the sum of the processes'
-rates. Processes start, load data and compile at slightly different times, so a process may run some timed epochs
-while others are not yet (or no longer) training; the last two columns count only the updates done while every
-process was in its timed epochs (each epoch's updates spread evenly over its interval), which is the figure to
-trust when the two totals differ. Children run with XLA_PYTHON_CLIENT_PREALLOCATE=false (unless the environment
-sets it) so that N of them fit on one GPU. `--ours` then times, in this process, once the N children have exited
-and before the next N start, this project's vmapped ReBRAC (bench/rebrac_speed.py's timing) for N seeds at the
-same sizes, so each ratio comes from the same call and a run cut short (a time limit, `timeout`) keeps the rows
-it finished, ours beside CORL's. This process holds its own GPU context and ours' dataset (built once) while the
-children run; it does no work then, and it does not preallocate either.
+A process's updates/s comes from consecutive per-epoch log timestamps, leaving out epoch 0 (compiling) and any
+interval with an evaluation: the timed epochs are 2 .. E-1. "Total" sums the processes' rates; the last two
+columns count only updates done while every process was in its timed epochs, the figure to trust when the totals
+differ. Children run with XLA_PYTHON_CLIENT_PREALLOCATE=false so N fit on one GPU. `--ours` times, after each N's
+children exit, this project's vmapped ReBRAC (bench/rebrac_speed.py's timing) for N seeds at the same sizes.
 """
 
 import argparse
@@ -205,8 +181,7 @@ def read_log(path: str) -> list[dict]:
 
 
 def timed_intervals(records: list[dict], updates: int) -> list[tuple[float, float, int]]:
-    """(start, end, updates) of each timed epoch: consecutive training logs, skipping the interval that ends with
-    epoch 0's log (compile) and any interval with an evaluation log inside it."""
+    """(start, end, updates) of each timed epoch, skipping epoch 0 (compile) and intervals holding an evaluation."""
     intervals, previous, evaluated = [], None, False
     for r in records:
         if any(k.startswith("eval/") for k in r["keys"]):
@@ -223,8 +198,7 @@ def rate(intervals: list[tuple[float, float, int]]) -> float:
 
 
 def common_window(per_process: list[list[tuple[float, float, int]]]) -> tuple[float, float]:
-    """Seconds during which every process was in its timed epochs, and the updates all of them did in that time
-    (an epoch's updates counted in proportion to the part of its interval inside the window)."""
+    """Seconds during which every process was in its timed epochs, and the updates done then (pro rata per epoch)."""
     start = max(iv[0][0] for iv in per_process)
     end = min(iv[-1][1] for iv in per_process)
     if end <= start:
@@ -273,8 +247,7 @@ def run_processes(args, n: int, stubs: str, out: str) -> list[list[tuple[float, 
 
 
 def ours(args, seeds: int, data) -> float:
-    """Seed-updates/s of this project's ReBRAC for `seeds` vmapped seeds on `data` (rebrac_speed.random_dataset of
-    `--size` rows), timed as bench/rebrac_speed.py does."""
+    """Seed-updates/s of this project's ReBRAC for `seeds` vmapped seeds on `data`, timed as bench/rebrac_speed.py."""
     from rebrac_speed import ACTION_DIM, OBS_DIM
     from timing import first_keys, time_epochs
 
@@ -318,7 +291,6 @@ def main() -> None:
         os.makedirs(stubs)
         os.makedirs(out, exist_ok=True)
         write_stubs(stubs)
-        # the script's imports, with the stubs, and the device, before N processes start
         probe = subprocess.run([sys.executable, "-c", (
             "import chex, d4rl, flax, gym, jax, optax, pyrallis, tqdm, wandb; d = jax.devices()[0]; "
             "print(f'{d.platform} {d.device_kind}; jax {jax.__version__}')")], env=child_env(args, stubs),

@@ -3,21 +3,10 @@
     python bench/fused_layer.py [--members 2 20 200] [--batch 1024] [--width 256] [--layers 200]
     python bench/fused_layer.py --check        # the Pallas kernel against the XLA layer (interpret mode off a GPU)
 
-The question it answers is the one the ReBRAC profile leaves open (docs/benchmarks.md): an update is about 100
-small kernels, and fusing each layer's GEMM, bias, ReLU and LayerNorm into one kernel would cut that to about 30,
-but whether that makes an update faster depends on how long the fused kernel takes against the kernels it
-replaces. The first table times the forward pass of one layer; the second the forward and backward passes as
-training runs them (offrl.fused's custom gradient: the kernel also writes the pre-activation, the backward pass is
-XLA's). The optimiser is not part of either.
-
-Each row runs `--layers` layers one after the other in a `lax.scan` (each layer's output is the next one's input,
-so nothing overlaps) for `--members` critics (2 critics x seeds) and reports µs per layer. The layers share one set
-of parameters: the time of a layer does not depend on their values. The Pallas kernel computes a block of rows of
-one member per program: the GEMM over the input width in chunks of 32 (a whole 256 x 256 float32 weight block
-would not fit a GPU's shared memory), then bias, ReLU and LayerNorm on the rows it holds. On a GPU it is compiled
-with Triton; elsewhere it runs in Pallas's interpret mode, which only checks that it computes the same thing.
-The kernel is offrl.fused's, which `rebrac.fused_critic` trains with; `bench/rebrac_speed.py --fused` times whole
-updates with it.
+Fusing each layer into one Pallas kernel (offrl.fused) cuts an update's ~100 small kernels to ~30; is it faster?
+Each row runs `--layers` chained layers in a `lax.scan` for `--members` critics (2 critics x seeds), in µs per
+layer: the forward pass, then forward and backward as training runs them. Off a GPU, Pallas's interpret mode only
+checks correctness. `bench/rebrac_speed.py --fused` times whole updates with the kernel.
 """
 
 import argparse
@@ -33,7 +22,7 @@ from offrl.fused import fused_hidden_layer, interpret_here, pallas_layer, xla_la
 
 
 def layer_params(key, members: int, width: int):
-    """PyTorch-style uniform kernels, bias 0.1 (offrl.networks' hidden layers) and a LayerNorm moved off 1 and 0."""
+    """PyTorch-style uniform kernels, bias 0.1 and a LayerNorm moved off 1 and 0."""
     k1, k2, k3 = jax.random.split(key, 3)
     bound = 1.0 / np.sqrt(width)
     kernel = jax.random.uniform(k1, (members, width, width), minval=-bound, maxval=bound)
@@ -48,8 +37,7 @@ def layer_inputs(members: int, batch: int, width: int):
 
 
 def chained(layer, layers: int, gradient: bool = False):
-    """`layers` applications of `layer`, each on the previous output, as one jitted scan; with `gradient`, the
-    gradient of the output's sum with respect to the input and the parameters (forward and backward passes)."""
+    """`layers` chained applications of `layer` as one jitted scan; with `gradient`, the output sum's gradient."""
 
     def run(x, params):
         return jax.lax.scan(lambda h, _: (layer(h, *params), None), x, None, length=layers)[0]

@@ -2,21 +2,15 @@
 
     PYTHONPATH=. python bench/lstm_wavefront.py [--repeats 10] [--batch 256] [--horizon 5] [--candidates 1024]
 
-Which schedule is faster is a property of the device (world_model/lstm.py describes the two). Needs only the
-repository's files (no git). Default sizes (10-step window, 10 LSTM layers of 128, GRU 512) with hopper's shapes on
-random data (speed does not depend on the values); both schedules get the same parameters. For each workload:
+Which schedule is faster depends on the device (world_model/lstm.py describes both). Default sizes with hopper's
+shapes on random data, the same parameters for both schedules. Workloads:
 
     train step   jitted value_and_grad of world_model.train.dynamics_loss (batch, horizon; dropout on)
     vetting      jitted world_model.rollouts.candidate_statistics (prefix, last, 10 perturbations, 3 MC passes)
 
-it prints the time to lower and compile (the mean of two compiles, in the order layers, wavefront, wavefront,
-layers, after a warm-up compile of something small: the process's first compile pays start-up costs), the median
-run time over `--repeats` calls (the schedules take turns, one call each per round, after one warm-up call each),
-and the number of instructions in the optimised HLO (lines of `compile().as_text()` with ' = ', all computations:
-a proxy for kernel launches, counted once per loop body, so the horizon's scan body is counted once), and of them
-the dots; then the ratios wavefront / layers, and how far apart the two schedules' outputs are. Runs on JAX's
-default backend; the first line names the device (`jax.devices()[0].device_kind`). Most of its time is
-compiling.
+Printed per workload and schedule: compile time (mean of two, after a warm-up compile), median run time over
+`--repeats` calls (schedules taking turns), and optimised-HLO instructions and dots (a proxy for kernel launches;
+a loop body counts once); then the ratios wavefront / layers and how far apart the outputs are.
 """
 
 import argparse
@@ -63,8 +57,7 @@ def compile_timed(fn, *args):
 
 
 def time_runs(compiled_by_name: dict, args: tuple, repeats: int) -> tuple[dict, dict]:
-    """Median seconds per call, the schedules taking turns, one call each per round; and the warm-up calls'
-    outputs."""
+    """Median seconds per call, the schedules taking turns; and the warm-up calls' outputs."""
     times = {name: [] for name in compiled_by_name}
     outs = {name: jax.block_until_ready(compiled(*args)) for name, compiled in compiled_by_name.items()}
     for _ in range(repeats):
@@ -122,8 +115,7 @@ def main() -> None:
           f"cores; jax {jax.__version__}; {args.repeats} timed calls per schedule and workload")
     compile_timed(lambda x: jnp.tanh(x @ x), jnp.ones((8, 8)))  # the process's first compile pays start-up costs
     rows_out = []
-    # data and the VAE as arguments, as in training: closed over, jit would embed them as constants (and fold
-    # the VAE's score of constant windows at compile time)
+    # arguments, as in training: closed over, jit would embed them as constants and fold the VAE's score
     workloads = {f"train step (B={args.batch}, H={args.horizon})": (train_step, (params, t, k_drop, traj, stats)),
                  f"vetting ({args.candidates} candidates)": (vetting, (params, k_drop, vae, windows))}
     for label, (make, fn_args) in workloads.items():

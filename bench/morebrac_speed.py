@@ -5,26 +5,15 @@
     python bench/morebrac_speed.py --cost --env hopper [overrides]    # XLA's FLOP counts, no data, no timing
     python bench/morebrac_speed.py --memory 0 5 2 --env hopper        # a synthesis round's memory per seed
 
-The world model comes from the config's `world_model` section (trained first if it is not cached). Both
-algorithms run `--epochs` timed jitted epochs after one warm-up epoch that compiles, with the same seeds,
-updates per epoch and batch size, evaluation excluded; MoReBRAC's epochs are hybrid ones (synthesis included),
-once for each rollout start in `--starts` (reset trajectories carried across rounds, or branches from real
-windows) at the same rollouts x steps per round.
-Synthesis alone is then timed for each `--rollouts` count and each sensitivity scope in `--scopes` (the whole
-window perturbed, the default, or only the current (s, a)): candidates are the live (s, a) pairs that were vetted,
-so rollouts cut short by termination or truncation count only their live steps.
+The world model is the config's `world_model` (trained first if not cached). Both algorithms run `--epochs` timed
+jitted epochs after a compiling warm-up with the same seeds, updates and batch size, evaluation excluded;
+MoReBRAC's hybrid epochs (synthesis included) run once per rollout start in `--starts`. Synthesis alone is then
+timed per `--rollouts` count and sensitivity scope in `--scopes`; candidates are the live (s, a) pairs vetted.
 
-`--cost` needs no dataset and trains nothing: it compiles one vetting step (`candidate_statistics`) per
-sensitivity scope for freshly initialised world-model weights of the config's sizes (FLOPs do not depend on the
-weights) and one ReBRAC update, and prints XLA's FLOP counts (`cost_analysis()` of the backend it runs on): per
-candidate, per update, and a hybrid epoch's synthesis (rollouts x rollout_length candidates every synth_every
-updates) as a multiple of its updates. The encoder has no loops, so the count covers every cell. It then counts one
-synthesis round with reset starts against one with window starts (the restarts' gathers and actor passes are
-what reset starts add).
-
-`--memory` compiles one seed's synthesis round at the config's sizes for each perturbation batch and prints
-XLA's temporary buffer size (`memory_analysis()` of the backend it runs on): what each seed adds to a hybrid
-epoch's memory, and so how many seeds fit on a card.
+`--cost` trains nothing and needs no data: it prints XLA's `cost_analysis()` FLOPs per vetted candidate per scope
+(freshly initialised weights), per ReBRAC update, a hybrid epoch's synthesis as a multiple of its updates, and one
+synthesis round with reset against window starts. `--memory` prints XLA's temporary buffer size of one seed's
+synthesis round per perturbation batch: what each seed adds to a hybrid epoch, so how many seeds fit on a card.
 """
 
 import argparse
@@ -78,8 +67,7 @@ def print_costs(config: morebrac.MoReBRACConfig, scopes: list[str]) -> None:
 
 
 def print_round_costs(config: morebrac.MoReBRACConfig, spec: WorldModelSpec, wm) -> None:
-    """XLA's FLOPs and bytes of one synthesis round (one step of its scan: XLA counts a loop body once, and both
-    starts run the same H steps) with reset starts against window starts, at `COST_CANDIDATES` rollouts."""
+    """XLA's FLOPs and bytes of one synthesis round's scan step, reset against window starts."""
     env, p = env_spec(config.env), config.morebrac
     rng = np.random.default_rng(0)
     rows = 10 * COST_CANDIDATES
@@ -107,8 +95,7 @@ def print_round_costs(config: morebrac.MoReBRACConfig, spec: WorldModelSpec, wm)
 
 
 def print_round_memory(config: morebrac.MoReBRACConfig, batches: list[int]) -> None:
-    """XLA's temporary memory of one seed's synthesis round (the configured rollouts and starts) for each
-    perturbation batch: the buffers a hybrid epoch holds per seed on top of its training state."""
+    """XLA's temporary memory of one seed's synthesis round for each perturbation batch."""
     env, p, cfg = env_spec(config.env), config.morebrac, config.world_model
     spec = WorldModelSpec(dynamics_spec(cfg, env.obs_dim, env.action_dim), cfg.vae_hidden)
     sim = Simulator(spec, env, initial_world_model(spec))
@@ -188,7 +175,7 @@ def main() -> None:
         for b in args.rollouts:
             settings = dataclasses.replace(morebrac.rollout_settings(p, thresholds, spec), num_rollouts=b,
                                            switches=switches, start="window")
-            # the world model, data and actor as arguments, as in training (closed over, they would be constants)
+            # arguments, as in training: closed over, they would be compiled in as constants
             rollout = jax.jit(lambda sim, traj, params, key, settings=settings: synthesize(
                 sim, traj, policy, params, key, settings)[0].stats)
             jax.block_until_ready(rollout(sim, traj, params, jax.random.PRNGKey(0)))

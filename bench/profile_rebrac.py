@@ -2,12 +2,10 @@
 
     python bench/profile_rebrac.py [--seeds 1 10] [--updates 200] [--trace_dir /tmp/rebrac_trace]
 
-For each seed count it compiles the seed-vmapped epoch of `bench/rebrac_speed.py`, runs it once, then traces one
-more epoch with `jax.profiler` and reads the trace back (`jax.profiler.ProfileData`): the device's kernel events
-give kernels per update and busy time per update; the gap to the wall-clock per update is launch latency and
-idle time. The same is done with Adam over one flat parameter vector per network (`optax.flatten`: the same
-arithmetic in fewer, larger kernels), a lever when an update is many small kernels. Without a GPU the trace
-has no device plane and only the wall-clock columns are printed.
+For each seed count it traces one epoch of `bench/rebrac_speed.py`'s seed-vmapped epoch after a warm-up, with
+`jax.profiler`: kernels and kernel time per update, against wall-clock (the gap is launch latency and idle time).
+The same with Adam over one flat vector per network (`optax.flatten`: fewer, larger kernels). Without a GPU only
+the wall-clock columns are printed.
 """
 
 import argparse

@@ -4,23 +4,15 @@
         [--fused] [--sweep]
     python bench/rebrac_speed.py --cost [--seeds 1 10 100]     # XLA's FLOP and byte counts per seed-update
 
-Runs on JAX's default backend (the GPU when there is one; JAX_PLATFORMS=cpu forces the CPU). Each row times whole
-jitted epochs of 1000 updates after one warm-up epoch, excluding evaluation. `--baseline` also times, in the same
-process, an epoch with CORL's loop structure (a fori_loop with a per-update lax.cond between the full and the
-critic-only update) over the same networks and losses, so the gain from the scan structure is a ratio measured on
-the same card. `--fused` also times the critics' hidden layers as Pallas kernels (`rebrac.fused_critic`,
-offrl/fused.py) against XLA's kernels, in the same process. `--sweep` also times N members of a hyperparameter
-sweep (`--sweep rebrac.actor_bc_coef=... --sweep rebrac.critic_bc_coef=...`, offrl/sweep.py) in place of N
-seeds: the BC coefficients are per-member traced scalars instead of compiled constants, as a sweep run trains
-them. Speed does not depend on the data's values, so the dataset is random with hopper's shapes.
+Runs on JAX's default backend (JAX_PLATFORMS=cpu forces the CPU) on random data with hopper's shapes. Each row
+times whole jitted epochs of `--updates` updates after a warm-up epoch, evaluation excluded. Extra rows, in the same
+process: `--baseline` CORL's loop structure (a fori_loop with a per-update lax.cond) over the same networks and
+losses; `--fused` the critics' hidden layers as Pallas kernels (`rebrac.fused_critic`); `--sweep` N members of a
+BC-coefficient sweep (offrl/sweep.py) in place of N seeds, the coefficients traced as a sweep run trains them.
 
-`--cost` prints, instead of timing, the compiled program's own count (`cost_analysis()` of the backend it runs
-on) of FLOPs and bytes accessed per seed-update. It compiles an epoch of one group of policy_freq updates, because
-XLA counts a loop's body once whatever its trip count. Multiplied by a measured seed-updates/s, these say how
-close a run comes to the card's compute and memory rates; the byte count is that of the compiler's own fusions,
-an estimate of memory traffic, not a measurement of it. The count runs on a dataset of one batch of rows, not
-`--size`: XLA's CPU count charges a batch's gather with the whole array it gathers from, whereas the card reads
-only the batch's rows (docs/benchmarks.md, "XLA's count on the GPU", gives the size of the difference).
+`--cost` prints instead XLA's `cost_analysis()` FLOPs and bytes accessed (an estimate) per seed-update, from one
+policy_freq group (XLA counts a loop body once) on one batch of rows (XLA's CPU count charges a gather with the
+whole array it gathers from; docs/benchmarks.md).
 """
 
 import argparse
@@ -76,9 +68,7 @@ def corl_style_epoch(ac: ActorCritic, updates: int):
 
 
 class SweepMembers:
-    """ReBRAC's members as a sweep run trains them (offrl/sweep.py, offrl/training.py): each member's algorithm is
-    rebuilt inside the vmapped program from its row of the per-member arrays, so its BC coefficients are traced
-    scalars. The members cycle over a 3 x 2 grid; speed does not depend on the values."""
+    """ReBRAC's members as a sweep run trains them (offrl/sweep.py): traced BC coefficients, a 3 x 2 grid."""
 
     AXES = ("rebrac.actor_bc_coef=0.001,0.01,0.1", "rebrac.critic_bc_coef=0.01,0.1")
 
@@ -88,8 +78,7 @@ class SweepMembers:
         self.sweep = float_sweep(self.config, lambda c: make_algorithm(c, OBS_DIM, ACTION_DIM))
 
     def keys(self, members: int):
-        """Per member: its PRNG key and its row of the per-member arrays, the grid cycled to `members` settings of
-        one seed each (the config's num_seeds is 1)."""
+        """Per member: its PRNG key and its row of the per-member arrays, the grid cycled to `members` settings."""
         settings = self.sweep.settings
         values = member_arrays(self.config, [settings[m % len(settings)] for m in range(members)])
         return first_keys(members), jax.tree.map(jnp.asarray, values)
@@ -105,8 +94,7 @@ class SweepMembers:
 
 
 def cost_per_seed_update(ac: ActorCritic, seeds: int, data: Transitions) -> dict[str, float]:
-    """XLA's FLOP and byte counts per update and per row of the seed axis of `seeds` vmapped seeds (a single seed
-    runs beside its copy, as training runs it, so it costs two rows)."""
+    """XLA's FLOP and byte counts per update and per seed-axis row (a single seed runs beside its copy: two rows)."""
     keys = first_keys(seeds)[padded_rows(seeds)]
     obs_dim, action_dim = data.observations.shape[-1], data.actions.shape[-1]
     state = jax.jit(vmap_seeds(lambda k: ac.init(k, obs_dim, action_dim)))(keys)

@@ -2,12 +2,9 @@
 
     python bench/seed_scaling.py [--seeds_per_device 4] [--devices 1 2 4 8] [--epochs 3]
 
-Each row trains seeds_per_device x D seeds with the seed axis sharded over D devices (offrl.seeds.seed_placement,
-the training loop's own placement) and the dataset replicated, timing whole jitted epochs of 1000 updates after a
-warm-up epoch that compiles. Perfect scaling keeps the wall-clock per epoch constant as D grows, so seed-updates/s
-grows D times. Rows for more devices than the host has are skipped. On CPU, XLA_FLAGS=
---xla_force_host_platform_device_count=4 makes four devices out of one host's cores, which checks the program,
-not the speed.
+Each row trains seeds_per_device x D seeds sharded over D devices (offrl.seeds.seed_placement), data replicated;
+perfect scaling keeps seconds per epoch constant. Rows for more devices than the host has are skipped. On CPU,
+XLA_FLAGS=--xla_force_host_platform_device_count=4 checks the program, not the speed.
 """
 
 import argparse

@@ -3,18 +3,11 @@
     PYTHONPATH=. python bench/stage1_step.py [--schedules layers wavefront] [--batch 256 2048] [--steps 20]
         [--repeats 5] [--compile_workers 4]
 
-The step is world_model.train's own jitted epoch (the 5-step autoregressive loss, its gradient, clipping and
-AdamW), run for `--steps` steps per call at the default model sizes with hopper's shapes on random data (speed does
-not depend on the values). Stage 1's time is mostly (compile) + (steps x seconds per step), so this table is what
-one needs to choose `world_model.batch_size`, `steps_per_epoch`, `max_epochs` and `lstm_schedule` for a time
-budget. Printed per variant: trace + compile seconds, the median seconds per call over `--repeats` calls
-(lstm_wavefront.time_runs: variants take turns, after one warm-up call each), milliseconds per step, windows per
-second, and seconds for 500 steps. Every variant is called with the same inputs.
-
-With `--compile_workers N` > 1 the variants are first compiled in N spawned processes that write a temporary
-persistent compilation cache, so the compiles run side by side (they are CPU-bound, and a GPU machine has many
-cores); the timing process then loads each from that cache and times them one after another. The compile column
-is then each worker's time with the others compiling beside it: an upper bound on a lone compile.
+The step is world_model.train's jitted epoch, `--steps` steps per call at the default sizes with hopper's shapes
+on random data: what one needs to choose `world_model.batch_size`, `steps_per_epoch`, `max_epochs` and
+`lstm_schedule` for a time budget. Printed per variant: trace + compile seconds, ms per step (median of `--repeats`
+calls), windows per second and seconds per 500 steps. `--compile_workers N` > 1 compiles the variants side by side
+in N processes through a temporary cache; the compile column is then an upper bound on a lone compile.
 """
 
 import argparse
@@ -46,8 +39,7 @@ def config(schedule: str, batch: int, steps: int) -> WorldModelConfig:
 
 
 def epoch_inputs(steps: int) -> tuple:
-    """(params, opt_state, key, traj, stats, rows): the same for every variant (neither the parameters nor the
-    optimizer's state depend on the schedule or the batch size)."""
+    """(params, opt_state, key, traj, stats, rows), the same for every variant."""
     cfg = config(LSTM_SCHEDULES[0], 1, steps)
     _, params = init_dynamics(dynamics_spec(cfg, OBS_DIM, ACTION_DIM), jax.random.PRNGKey(0))
     traj = random_trajectories()

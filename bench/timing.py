@@ -8,14 +8,13 @@ from offrl.seeds import keys_of_seeds, padded_rows, vmap_seeds
 
 
 def first_keys(seeds: int) -> jax.Array:
-    """The keys of seeds 0 .. seeds - 1 of a run whose seed is 0, so every bench times the seeds a run trains."""
+    """The keys of seeds 0 .. seeds - 1 of a run whose seed is 0, as a run trains them."""
     return keys_of_seeds(0, seeds)
 
 
 def warm_epoch(init, epoch, keys, data):
-    """The jitted epoch of len(keys) vmapped seeds and the state after one warm-up epoch that compiled it. A single
-    seed runs beside a copy of itself, as training runs it (offrl/seeds.py); sharded keys come padded already.
-    `keys` may be a pytree of per-seed arrays (a sweep member's key and hyperparameters), as `init` takes it."""
+    """The jitted epoch of len(keys) vmapped seeds and its state after a compiling warm-up epoch; `keys` may be a
+    pytree of per-seed arrays, and a single seed runs beside a copy of itself, as in training (offrl/seeds.py)."""
     seeds = len(jax.tree.leaves(keys)[0])
     if seeds < len(padded_rows(seeds)):
         keys = jax.tree.map(lambda x: x[padded_rows(seeds)], keys)
@@ -37,7 +36,6 @@ def time_epochs(init, epoch, keys, data, epochs: int) -> float:
 
 
 def compiled_cost(lowered) -> dict[str, float]:
-    """XLA's own counts (FLOPs, bytes accessed, ...) of a lowered program, compiled for the default backend. XLA
-    counts a loop's body once, whatever its trip count."""
+    """XLA's counts (FLOPs, bytes accessed, ...) of a lowered program; a loop's body counts once, whatever its trips."""
     cost = lowered.compile().cost_analysis()
     return cost[0] if isinstance(cost, list) else cost  # a list of one dict in some JAX versions

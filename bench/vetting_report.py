@@ -4,13 +4,10 @@
         --world_model.datasets '[]' --world_model.dataset_paths '[random.hdf5,medium.hdf5,mixed.hdf5]' \
         [--actor runs/.../actor_seed0.npz] [--rollouts 20000]
 
-For every file the world model was trained on, one row:
-- R^2 of next states (mean over dimensions) and rewards per horizon step, on that file's share of the world
-  model's held-out validation episodes (the same split as stage-1 training, so no training rows);
-- the vetting thresholds calibrated on that file's real windows, as a MoReBRAC run on it would calibrate them;
-- the pass rate of each filter and the acceptance rate of `--rollouts` synthetic rollouts started from that
-  file's windows, with `--actor` (an actor exported by a training run) or, without it, a freshly initialised
-  actor (then the rates describe an untrained policy's rollouts, not a trained one's).
+One row per file the world model was trained on: R^2 of next states and rewards per horizon step on that file's
+share of the held-out validation episodes; the vetting thresholds calibrated on its windows; and the pass rate of
+each filter and acceptance rate of `--rollouts` rollouts from its windows, with `--actor` (exported by a training
+run) or else a freshly initialised actor.
 """
 
 import argparse
@@ -84,10 +81,8 @@ def main() -> None:
             layers, mean, std = actor_layers(params), norm.mean, norm.std
         layers = [(jnp.asarray(kernel), jnp.asarray(bias)) for kernel, bias in layers]
         policy = PolicyView(mlp_act, jnp.asarray(mean), jnp.asarray(std))
-        # one round of H-step branches from the file's own windows: what the thresholds calibrated on it pass
         settings = RolloutSettings(args.rollouts, p.rollout_length, p.exploration_noise, thresholds, switches,
                                    start="window")
-        # arrays as arguments: closed over, jit would embed them as constants
         rollout = jax.jit(lambda sim, traj, layers, key, policy=policy, settings=settings: synthesize(
             sim, traj, policy, layers, key, settings)[0].stats)
         stats = rollout(Simulator(wm_spec, env, wm), traj, layers, jax.random.PRNGKey(config.seed))

@@ -9,12 +9,9 @@
 
 What runs, each as its own process (logs in <out>/logs/), as soon as what it needs exists:
 
-    collect_<kind>    random (random policy), medium (`--policy`), expert (`--expert_policy`) and, when it is the
-                      target, mixed (`--policy` with N(0, 0.3^2) action noise) files of the environment, side by
-                      side on the CPUs (`offrl.collect`)
-    stage1_morebrac   MoReBRAC's world model on random + medium + expert (the paper pretrains on several datasets
-                      of the environment), with the default settings (early stopping) and `--wm_time_limit_minutes`
-                      as a guard
+    collect_<kind>    random, medium (`--policy`), expert (`--expert_policy`) and, as the target, mixed (`--policy`
+                      with N(0, 0.3^2) action noise) files, side by side on the CPUs (`offrl.collect`)
+    stage1_morebrac   MoReBRAC's world model on random + medium + expert, `--wm_time_limit_minutes` as a guard
     stage1_more       MORE's LSTM-only simulator on the same files, after MoReBRAC's (one stage 1 at a time)
     <arm>             each of `--algorithms` (ARMS) on the target file, ReBRAC from the moment it is collected,
                       the model-based arms after their world model:
@@ -25,23 +22,14 @@ What runs, each as its own process (logs in <out>/logs/), as soon as what it nee
     morebrac_authors  MoReBRAC with the penalty of the authors' code (K_pen 0.01, onset l_p at p's 5 % quantile)
     more              MORE
 
-Training runs share the one GPU (XLA_PYTHON_CLIENT_PREALLOCATE=false) while their evaluations use the CPUs. Each
-gets `--time_limit_minutes` = the minutes left of `--budget_minutes` when it starts, less `--margin_minutes` for
-its final evaluation and outputs: a run that hits the limit stops at the end of that epoch and reports the update
-count it reached (final_scores.json), so the table never passes it as a full-length run. Running the command again
-with the same --out skips finished jobs and resumes started runs from their checkpoints.
+Training runs share the GPU (XLA_PYTHON_CLIENT_PREALLOCATE=false); each gets `--time_limit_minutes` = what is
+left of `--budget_minutes` less `--margin_minutes`, and reports the updates it reached. Running again with the
+same --out skips finished jobs and resumes started runs. Presets: `full` (1M-step files, 1M updates), `short`,
+`small` (small files and networks, about 40 minutes on 2 CPU cores) and `toy` (a minute, to check the pipeline).
 
-Presets: `full` (the defaults: 1M-step files, 1M updates), `small` (200k-row files, networks 64 wide, batch 256, a
-smaller world model, 30k updates with 10k of warm-up, 2,000 rollouts per round: about 40 minutes on 2 CPU cores,
-for developing without a GPU; its numbers are small-scale ones, not the paper's setting) and `toy` (a minute, to
-check the pipeline).
-
-Outputs in <out>: data/ (the collected files), world_models/ (the cache), runs/ (the run folders), logs/,
-progress.md (rewritten every few seconds: what runs, for how long, each log's last line) and results/: the table
-builder's main and ablation tables, curves.png (every arm's mean and spread over seeds) and report.md (machine,
-commit, commands, behaviour returns, stage-1 time and R^2 per horizon step, per-seed final scores with the updates
-reached, and per model-based arm the filters' pass rates over training and per trajectory age, and the length and
-model return of its synthetic trajectories).
+Outputs in <out>: data/, world_models/, runs/, logs/, progress.md (what runs, for how long, each log's last line)
+and results/: the main and ablation tables, curves.png and report.md (machine, commit, datasets, stage 1, final
+scores, and each model-based arm's filter pass rates over training and per trajectory age).
 """
 
 from __future__ import annotations
@@ -84,7 +72,7 @@ PRESETS = {
     # sizes of the collected files, stage-1 overrides, training overrides per algorithm, epochs between evaluations
     "full": {"steps": {"random": 1_000_000, "medium": 1_000_000, "expert": 1_000_000, "mixed": 300_000}, "wm": [],
              "train": {}, "eval_every": 25},
-    # full sizes and files at 150k updates, synthesis from 20k: a first look at one dataset in about 10 GPU minutes
+    # full sizes and files at 150k updates, synthesis from 20k: a first look at one dataset
     "short": {"steps": {"random": 1_000_000, "medium": 1_000_000, "expert": 1_000_000, "mixed": 300_000}, "wm": [],
               "train": {"all": ["--num_epochs", "150"], "morebrac": ["--morebrac.warmup_updates", "20000"]},
               "eval_every": 10},
@@ -117,8 +105,7 @@ PRESETS = {
 
 
 def shown(command: list[str]) -> str:
-    """A command as the logs record it: `python` for this interpreter and paths inside the repository relative to
-    it, so a log reads the same on every machine."""
+    """A command as the logs record it, `python` and repository-relative paths, the same on every machine."""
     words = ["python" if word == sys.executable else word.replace(f"{ROOT}{os.sep}", "") for word in command]
     return shlex.join(words)
 
@@ -361,9 +348,8 @@ class Experiment:
 
     # results
     def results(self) -> None:
-        """The table builder's main table (ReBRAC and MoReBRAC at its defaults) and ablation table (MoReBRAC and
-        its window-rollout variant); every arm's curves and numbers go into curves.png and report.md (the authors'
-        penalty is no ablation flag, so the builder would refuse it beside the default in one cell)."""
+        """The main and ablation tables, curves.png and report.md; the authors' penalty is no ablation flag, so only
+        the last two show it."""
         py, results = sys.executable, self.out / "results"
         finished = {j.name: str(j.run_dir) for j in self.jobs.values() if j.run_dir is not None and
                     (j.run_dir / "final_scores.json").exists()}
@@ -473,9 +459,8 @@ def synthesis_epochs(job: Job) -> list[dict]:
 
 
 def filter_rows(job: Job) -> list[str]:
-    """The filters' pass rates, the truncation rate and the synthetic trajectories' length and model score at five
-    points of training, then the acceptance and truncation per trajectory age over the whole run (means over seeds
-    and, for the ages, over epochs weighted by their candidates)."""
+    """Filter pass rates and synthetic trajectories' length and score at five points of training, then the rates
+    per trajectory age over the run (means over seeds, ages weighted by their candidates)."""
     epochs = synthesis_epochs(job)
     if not epochs:
         return [f"{job.run_dir.name}: no synthesis epoch logged", ""]

@@ -1,10 +1,5 @@
-"""The algorithms the lab knows: one entry each, in the paper's column order. Adding an algorithm to the tables
-and the planner is adding its entry here (and its script in `algorithms/`); nothing below the lab changes.
-
-An entry names the algorithm as its run folders record it (run.json, the config class's `algorithm`), the name
-the tables show, the script that trains it, its config class ("module:Class", imported only when asked for), the
-config sections that class reads (its own and those it reuses: MoReBRAC's config holds ReBRAC's section), and its
-ablation flags: config fields, dotted, that a variant sets to another value (a switch to false).
+"""The algorithms the lab knows, one entry each in the paper's column order: adding an algorithm to the tables and
+the planner is adding its entry here (and its script in `algorithms/`).
 """
 
 from __future__ import annotations

@@ -1,20 +1,10 @@
 """Finished run folders grouped into the cells of a results table, with the checks that keep a cell honest.
 
-A cell is one (algorithm, variant, dataset). Everything is read from the run folders (`offrl/run_dir.py`): the
-algorithm from `run.json`, the variant (the algorithm's ablation flags that are off, as the registry
-lists them) and the dataset from `config.yaml`, the final scores from `final_scores.json`, the learning curves from
-`metrics.jsonl`; run names are never parsed.
-
-Pooling rule: several run folders may fill one cell (seeds split over runs or machines); their seeds are pooled
-when the runs agree on every resolved config field except `POOL_IGNORES` (seeds and bookkeeping) and no seed
-appears twice; the cell's mean and std (ddof 0, as final_scores.json) are then over all pooled seeds. Otherwise
-the cell is refused, and the error names the runs and how to leave all but one kind of them out: first for
-different datasets (`dataset` or `dataset_path` differ as written), then for different update counts (`num_epochs`
-x `updates_per_epoch`, or the updates of the final evaluation), then for any other setting.
-
-A run that `time_limit_minutes` stopped early (final_scores.json's `stopped_at_time_limit`) counts with the updates
-it reached: its final evaluation is not at its configured count, so it never shares a cell with a full-length run,
-and the tables name it (`Cell.describe`, the tables' notes). Its time limit itself is bookkeeping (POOL_IGNORES).
+A cell is one (algorithm, variant, dataset), all read from the run folders (run.json, config.yaml,
+final_scores.json, metrics.jsonl); run names are never parsed. Several runs may fill one cell: their seeds are
+pooled when they agree on every config field outside `POOL_IGNORES` and no seed appears twice. Otherwise the cell
+is refused, the error naming the runs: for different datasets, then update counts, then any other setting. A run
+the time limit stopped counts with the updates it reached, so it never shares a cell with a full-length run.
 """
 
 from __future__ import annotations
@@ -34,8 +24,7 @@ from offrl.datasets import dataset_name
 from offrl.envs import DATASET_TYPES, ENV_SPECS, parse_dataset_name
 from offrl.plotting import eval_curve
 
-# Config fields that may differ between runs pooled into one cell: seeds, where / how the run was recorded, and
-# which kernels computed it (the LSTM's cell order, the fused critic layers: the same values up to rounding).
+# Fields pooled runs may differ in: seeds, bookkeeping, and kernel choices that agree up to rounding.
 POOL_IGNORES = {"seed", "num_seeds", "output_dir", "run_name", "wandb_mode", "wandb_project", "resume",
                 "scan_unroll", "num_devices", "time_limit_minutes", "world_model.cache_dir",
                 "world_model.lstm_schedule", "rebrac.fused_critic"}
@@ -59,10 +48,8 @@ def flatten_config(config: dict, prefix: str = "") -> dict:
 
 
 def dataset_row(config: dict) -> tuple[str, str, str]:
-    """(row name, dataset type, env) of a run's dataset. A run that read `dataset_path` is named after that file:
-    its D4RL name when the file has D4RL's cache name ("hopper_medium-v2.hdf5"), else the file's stem with type
-    "other", so a self-collected file never passes for the D4RL dataset its config names. A run that read
-    `dataset` alone is named by it (a Minari id as `offrl.datasets.dataset_name` writes it, safe as a file name)."""
+    """(row name, dataset type, env) of a run's dataset. A `dataset_path` run is named after its file (its D4RL name
+    only for D4RL's cache name), so a self-collected file never passes for the D4RL dataset its config names."""
     name = config.get("dataset") or ""
     path = config.get("dataset_path") or ""
     stem = os.path.basename(os.path.normpath(path)).removesuffix(".hdf5") if path else ""
@@ -94,8 +81,7 @@ def row_order(row: tuple[str, str, str]) -> tuple:
 
 
 def recorded_algorithm(folder: Path) -> str:
-    """The algorithm a run folder's run.json records (written by offrl.run_dir); '' for a folder without one. Read
-    here rather than through offrl.run_dir, which would import JAX into the table builder."""
+    """The algorithm a folder's run.json records ('' if none); read here, as offrl.run_dir would import JAX."""
     meta = Path(folder) / "run.json"
     if not meta.is_file():
         return ""
@@ -142,8 +128,7 @@ class Run:
 
     @property
     def variant(self) -> tuple[str, ...]:
-        """The algorithm's ablation flags (dotted fields) set to their variant's value, in the registry's order; ()
-        for the full algorithm."""
+        """The algorithm's ablation flags set to their variant's value, in the registry's order; () for full."""
         flat = flatten_config(self.config)
         return tuple(a.field for a in registry.ablations(self.algorithm) if a.is_off(flat))
 
@@ -170,8 +155,7 @@ class Run:
         return np.asarray(self.final["normalized_score"]["per_seed"], np.float64)
 
     def curve(self) -> tuple[np.ndarray, np.ndarray]:
-        """(updates [T], normalised scores [T, seeds]) of the run's evaluations; updates = epoch x
-        updates_per_epoch; a repeated epoch (a resumed run) keeps its last record."""
+        """(updates [T], normalised scores [T, seeds]) of the run's evaluations; a repeated epoch keeps its last."""
         records = [json.loads(line) for line in (self.path / "metrics.jsonl").read_text().splitlines() if line]
         evals = {r["epoch"]: r for r in records if "eval/normalized_score" in r}
         per_epoch = int(self.config["updates_per_epoch"])
@@ -180,11 +164,8 @@ class Run:
 
 
 def find_runs(paths: list[str | Path], log=print) -> list[Run]:
-    """The finished run folders at or below `paths`: a folder with config.yaml is a run, not searched further
-    (wandb's folders are not searched); unfinished runs (no final_scores.json) are skipped with a note. A sweep's
-    folder (sweep.json) is left out with a note: its settings differ in the swept values, so they are no seeds of
-    one cell; `python -m experiments.tables sweep DIR` tabulates them, and a setting's own folder, given as a
-    path, is an ordinary run."""
+    """The finished run folders at or below `paths` (a folder with config.yaml is a run). Unfinished runs and sweep
+    folders are left out with a note: a sweep's settings are no seeds of one cell (`tables sweep` tabulates them)."""
     runs = []
 
     def visit(folder: Path):
@@ -293,8 +274,7 @@ class Cell:
 
 
 def group_cells(runs: list[Run], updates: int | None = None, log=print) -> dict[tuple, Cell]:
-    """Cells keyed by (algorithm, variant, row), each checked; `updates` keeps only runs whose final evaluation
-    was after that many updates."""
+    """Cells keyed by (algorithm, variant, row), each checked; `updates`: only runs evaluated last at that count."""
     cells: dict[tuple, Cell] = {}
     for run in runs:
         if updates is not None and run.updates[1] != updates:

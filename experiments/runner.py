@@ -1,10 +1,8 @@
 """The plan of runs that fills the tables, and the job runner that trains them (`python -m experiments.tables plan`).
 
-A planned run is one algorithm (or one ablation variant of it) on one config file with all its seeds vmapped in
-one process, named <algorithm>-<dataset> (<algorithm>-<slug>-<dataset> for a variant), its script and flags taken
-from `experiments.registry`. The plan prints a run's command, or says it is done (final scores, not stopped at
-the time limit) or in conflict (its folder holds a run of other settings); a started run, or one the time limit
-stopped, is continued with `--resume`. `--run` runs the commands, `--jobs N` of them at a time.
+A planned run is one algorithm (or ablation variant) on one config, all seeds vmapped in one process. The plan
+prints its command, or says it is done or in conflict (its folder holds other settings); a started or time-limited
+run continues with `--resume`. `--run` runs the commands, `--jobs N` at a time.
 """
 
 from __future__ import annotations
@@ -199,10 +197,8 @@ def plan_main(args, extra: list[str]) -> int:
 def run_commands(todo: list[PlannedRun], jobs: int, env: dict) -> list[str]:
     """Run `jobs` of the planned runs at a time, each logging to <output_dir>/<name>.log; the names that failed.
 
-    Several processes sharing one GPU must not each preallocate JAX's default 75% of its memory, so each gets
-    1 / jobs of 90% (XLA_PYTHON_CLIENT_MEM_FRACTION) unless the caller set how JAX allocates. They also compile
-    at the same time, on the host's CPUs, and a MoReBRAC run's hybrid-phase program is a long compile: many at
-    once slow each other down (docs/benchmarks.md), so a few jobs, not one per run, is the setting to start from."""
+    Runs sharing one GPU each get 1 / jobs of 90% of its memory unless the caller set how JAX allocates; their
+    compiles share the host's CPUs, so a few jobs, not one per run, is the setting to start from."""
     if not {"XLA_PYTHON_CLIENT_MEM_FRACTION", "XLA_PYTHON_CLIENT_PREALLOCATE"} & set(env):
         env = {**env, "XLA_PYTHON_CLIENT_MEM_FRACTION": f"{0.9 / jobs:.3f}"}
     waiting, running, failed = list(todo), [], []
@@ -239,10 +235,8 @@ def run_commands(todo: list[PlannedRun], jobs: int, env: dict) -> list[str]:
 
 @contextlib.contextmanager
 def sigterm_as_exit():
-    """SIGTERM raises SystemExit here, as Ctrl-C raises KeyboardInterrupt, so that the runs `plan --run` started
-    are stopped on the way out. A job scheduler or `kill` signals this process alone: without this its runs would
-    go on as orphans, each holding its share of the GPU. A stopped run keeps its folder and last checkpoint, and
-    the next `plan --run` resumes it. (Signal handlers can only be set from the main thread.)"""
+    """SIGTERM raises SystemExit here, so the runs `plan --run` started are stopped rather than left as orphans
+    holding the GPU; the next `plan --run` resumes them. (Signal handlers can only be set from the main thread.)"""
     if threading.current_thread() is not threading.main_thread():
         yield
         return

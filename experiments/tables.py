@@ -6,25 +6,17 @@
     python -m experiments.tables curves runs/ --out docs/results                    # curves_<dataset type>.png
     python -m experiments.tables sweep runs/<sweep run> [--out DIR]                 # sweep.md, sweep.csv
 
-`plan` (`experiments/runner.py`) skips finished runs and continues started ones with `--resume`, runs the time
-limit stopped included. `make table` runs the last three. The algorithms, their column names, scripts and
-ablation flags come from `experiments/registry.py`. Scores are the final D4RL normalised scores (x 100) of
-final_scores.json; curves come from metrics.jsonl's evaluations. How runs become cells, which runs may be pooled
-over seeds and which are refused: `experiments/results.py`. Every builder prints the run folders behind each cell.
+`plan` (`experiments/runner.py`) skips finished runs and continues started ones with `--resume`. `make table`
+runs the last three. Algorithms come from `experiments/registry.py`; scores are final D4RL normalised scores (x 100)
+of final_scores.json; how runs become cells: `experiments/results.py`. Every builder prints each cell's runs.
 
-Main table: rows are datasets grouped by type (random, medium, medium-replay, medium-expert, expert, full-replay),
-each group followed by its average, then the average over all D4RL rows; datasets that are not D4RL names go last
-(type "other") and into no average. An average is shown only for an algorithm that has every row it averages.
-Cells are mean +/- std over seeds; per row the best is bold and the second underlined, compared at the printed
-precision (ties share the mark). Only full algorithms go into the main table; the ablation variants of an
-algorithm (told apart by config.yaml's values of its ablation flags) go into its ablation table, as mean over
-seeds and % change against the full algorithm on the same dataset; its average row is the mean over datasets and
-the % change of that mean.
+Main table: datasets grouped by type, each group followed by its average (shown only for an algorithm with every
+row), then the D4RL average; non-D4RL datasets go last, in no average. Cells are mean +/- std over seeds; per row
+the best is bold and the second underlined at the printed precision. Ablation table: an algorithm's variants (its
+ablation flags in config.yaml), mean and % change against full on the same dataset.
 
-Sweep table (a run with `--sweep`, offrl/sweep.py): a row per setting in the sweep's order, the swept values as
-columns, then mean +/- std over seeds of the final score, the seeds and the setting's folder; the best mean is
-bold. Main and ablation tables leave sweep folders out (`experiments.results.find_runs`); give a setting's folder
-to put that setting in them.
+Sweep table (a `--sweep` run): a row per setting, the swept values as columns, then mean +/- std, seeds and folder;
+the best mean is bold. Main and ablation tables leave sweep folders out; give a setting's folder to include it.
 """
 
 from __future__ import annotations
@@ -195,8 +187,7 @@ def ablation_table(cells: dict[tuple, Cell], decimals: int = 1, algorithm: str |
             raise TableError(f"ablation variants of several algorithms ({', '.join(with_variants)}); choose one "
                              f"with --algorithm")
         (algorithm,) = with_variants
-    # A variant every run of the algorithm shares (runs from before a flag existed, such as window rollouts) is
-    # the table's baseline: said once in the note, not in every column.
+    # A variant every run of the algorithm shares is the table's baseline, said once in the note.
     common = set.intersection(*(set(v) for alg, v, _ in cells if alg == algorithm)) if with_variants else set()
     shared = tuple(f for f in next(v for alg, v, _ in cells if alg == algorithm) if f in common) if common else ()
     cells = {(alg, tuple(f for f in v if f not in common) if alg == algorithm else v, row): c
@@ -242,8 +233,7 @@ def ablation_table(cells: dict[tuple, Cell], decimals: int = 1, algorithm: str |
 
 
 def sweep_table(folder: Path, decimals: int = 1) -> tuple[Table, list[Path]]:
-    """A row per setting of the sweep in `folder` (see the module docstring); unfinished settings show a dash.
-    Returns the table and the setting folders behind it."""
+    """A row per setting of the sweep in `folder` (a dash while unfinished), and the setting folders behind it."""
     record, rows = sweep_rows(folder)
     fields = list(record["fields"])
     fmt = f"{{:.{decimals}f}}"
@@ -279,9 +269,8 @@ def sweep_table(folder: Path, decimals: int = 1) -> tuple[Table, list[Path]]:
 # curves
 def plot_curves(cells: dict[tuple, Cell], out: Path, algorithms: Sequence[str] | None = None,
                 band: str = "std") -> tuple[list[Path], list[Cell]]:
-    """One PNG per dataset type, a panel per dataset, a line per algorithm: the mean over seeds of the
-    normalised score against updates, with a +/- std or min-max band over seeds. Returns the files and the
-    cells drawn."""
+    """One PNG per dataset type, a panel per dataset, a line per algorithm (mean score, std or min-max band over
+    seeds); the files and the cells drawn."""
     import matplotlib
 
     matplotlib.use("Agg")
