@@ -1,18 +1,9 @@
 """The critic ensemble's hidden layers (Dense, ReLU, LayerNorm) as one Pallas kernel each, with a custom gradient.
 
-`offrl.networks.CriticEnsemble(fused=True)` runs its hidden-to-hidden layers through `fused_hidden_layer`; the XLA
-path (`xla_layer`, what `MLP` computes) stays the reference and the default. A layer of an ensemble of M members
-maps [M, B, K] to [M, B, N]; seeds vmapped outside add members to the kernel's grid through Pallas's batching rule.
-
-Forward: the kernel computes a block of rows of one member per program: the GEMM over the input width in chunks
-(a whole 256 x 256 float32 weight block would not fit a GPU's shared memory), then bias, ReLU and LayerNorm on the
-rows it holds. Under differentiation it also writes the pre-activation z = x W + b, so that the backward pass,
-written in XLA, needs no second GEMM for it: LayerNorm's and ReLU's vector-Jacobian product from z, then
-dW = x^T dz, dx = dz W^T, db = sum of dz.
-
-On a GPU the kernel is compiled by Pallas's Triton backend: there a kernel's refs stay in global memory and only
-the chunks it loads take registers, whereas the Mosaic GPU backend stages the whole weight block in shared memory
-(too large for 256 x 256). Elsewhere it runs in Pallas's interpret mode, which is slow and only for checking it.
+`CriticEnsemble(fused=True)` runs its hidden-to-hidden layers through `fused_hidden_layer`; `xla_layer` stays the
+reference and the default. The kernel does a block of rows of one member per program, its GEMM in chunks of the
+input width (a 256 x 256 float32 weight block does not fit a GPU's shared memory, hence Triton, not Mosaic), and
+saves the pre-activation so that the backward pass, in XLA, needs no second GEMM. Off a GPU it runs interpreted.
 """
 
 from functools import partial
@@ -28,8 +19,7 @@ BLOCK_ROWS = 32  # batch rows per kernel program
 
 
 def relu_layer_norm(z, scale, offset):
-    """ReLU, then LayerNorm over the last axis: the part of a hidden layer after its affine map, shared by the XLA
-    layer, the kernel and the kernel's gradient so that all three compute it the same way."""
+    """ReLU, then LayerNorm over the last axis: shared by the XLA layer, the kernel and its gradient."""
     h = jnp.maximum(z, 0.0)
     mean = jnp.mean(h, axis=-1, keepdims=True)
     var = jnp.mean((h - mean) ** 2, axis=-1, keepdims=True)

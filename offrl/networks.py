@@ -84,11 +84,8 @@ class Critic(nn.Module):
 
 
 class CriticEnsemble(nn.Module):
-    """`num_critics` independent critics evaluated in one batched call; output [num_critics, batch].
-
-    With `fused`, the same parameters are applied by `fused_critic_ensemble`: each LayerNorm hidden-to-hidden layer
-    is one Pallas kernel (offrl.fused). Initialisation and parameters are the default path's, and so are its values
-    and gradients up to float rounding."""
+    """`num_critics` independent critics evaluated in one batched call; output [num_critics, batch]. With `fused`,
+    each LayerNorm hidden-to-hidden layer is one Pallas kernel (offrl.fused), equal up to float rounding."""
 
     num_critics: int = 2
     hidden_dims: Sequence[int] = (256, 256, 256)

@@ -1,17 +1,10 @@
-"""Seeds as a leading array axis: one program trains and evaluates every seed, on one device or several.
+"""Seeds as a leading array axis: one program trains every seed, on one device or sharded over several.
 
-On several devices (the GPUs of a host) the seed axis of the training state is sharded over a one-axis mesh
-(`jax.sharding`) and the dataset is replicated; the jitted epoch is the same program, which XLA partitions so
-that each device runs its N / D seeds with no communication. Seed k's keys do not depend on the device count.
-
-Seed k draws the same keys whatever num_seeds is, and on a CPU it trains to the same bits. XLA picks a dot's
-reduction order by shape, the seed axis's length among them, so a vmapped seed rounds differently beside 3 seeds
-than beside 7. With `seed_loop` on (auto: on one CPU device) the programs run the seeds one after another under
-`lax.map`, whose body has one shape at every count, at about a vmap's cost on a CPU. The axis is padded to at least
-MIN_SEEDS_PER_PROGRAM rows with copies of its last seed, because XLA inlines a loop (or drops a batch axis) of one,
-which rounds differently again. A GPU's throughput comes from many seeds in one kernel, so there, and on several
-devices, the seeds are vmapped and agree across counts only to rounding. Checkpoints, metrics, evaluation and
-exported actors hold the real seeds only (`SeedPlacement.unpad`).
+Seed k draws the same keys whatever num_seeds is. XLA picks a dot's reduction order by shape, the seed axis's
+length among them, so with `seed_loop` on (auto: on one CPU device) the programs run the seeds one after another
+under `lax.map`, whose body has one shape at every count: seed k then trains to the same bits at any count. GPUs
+and several devices vmap the seeds, for throughput. The axis is padded to at least MIN_SEEDS_PER_PROGRAM rows
+(copies of the last seed): XLA inlines a loop or drops a batch axis of one, which rounds differently again.
 """
 
 from __future__ import annotations
@@ -30,26 +23,22 @@ MIN_SEEDS_PER_PROGRAM = 2  # never a seed axis of length 1
 
 
 def keys_of_seeds(seed: int, num_seeds: int) -> jax.Array:
-    """PRNGKey(seed) .. PRNGKey(seed + num_seeds - 1): seed k of a run is PRNGKey(seed + k), whatever num_seeds is,
-    so runs of different sizes agree per seed."""
+    """Seed k of a run is PRNGKey(seed + k), whatever num_seeds is."""
     return jax.vmap(jax.random.PRNGKey)(jnp.arange(seed, seed + num_seeds))
 
 
 def seed_keys(config) -> jax.Array:
-    """The keys of a run's seeds: keys_of_seeds of its seed and num_seeds."""
     return keys_of_seeds(config.seed, config.num_seeds)
 
 
 def vmap_seeds(fn: Callable, in_axes: tuple | int = 0) -> Callable:
-    """`jax.vmap(fn, in_axes)` over the seed axis, for any number of seeds: one seed is a batch of one, never the
-    unbatched function (which rounds differently)."""
+    """`jax.vmap` over the seed axis; one seed is a batch of one, never the unbatched function."""
     return jax.vmap(fn, in_axes=in_axes)
 
 
 def jit_seeds(fn: Callable, in_axes: tuple | int = 0, loop: bool = False, donate_argnums: int | tuple = ()) -> Callable:
-    """`fn` jitted over the seed axis (first wherever it is mapped; `in_axes` as `jax.vmap` reads it): vmapped, or
-    with `loop` as `lax.map`, one seed after another, whose body has one shape at every seed count. Give it at least
-    MIN_SEEDS_PER_PROGRAM seeds (`padded_rows`): XLA inlines a loop it knows runs once."""
+    """`fn` jitted over the seed axis (first where mapped, `in_axes` as for `jax.vmap`), vmapped or, with `loop`,
+    under `lax.map`; give it `padded_rows`."""
     if not loop:
         return jax.jit(vmap_seeds(fn, in_axes), donate_argnums=donate_argnums)
     axes = in_axes if isinstance(in_axes, tuple) else None
@@ -71,15 +60,13 @@ def jit_seeds(fn: Callable, in_axes: tuple | int = 0, loop: bool = False, donate
 
 
 def use_seed_loop(mode: str, num_devices: int = 1, platform: str | None = None) -> bool:
-    """Whether the programs loop over seeds for a `seed_loop` mode: `auto` does on one CPU device; several devices
-    always vmap."""
+    """`seed_loop` auto loops on one CPU device; several devices always vmap."""
     platform = jax.default_backend() if platform is None else platform
     return (mode == "on" or (mode == "auto" and platform == "cpu")) and num_devices == 1
 
 
 def padded_rows(num_seeds: int, num_devices: int = 1) -> np.ndarray:
-    """The real seed each row of the padded seed axis computes: device d's block of num_seeds / num_devices seeds,
-    then copies of its last seed up to MIN_SEEDS_PER_PROGRAM rows."""
+    """The real seed of each row of the padded axis: each device's block, its last seed repeated to the minimum."""
     per_device = num_seeds // num_devices
     rows_per_device = max(per_device, MIN_SEEDS_PER_PROGRAM)
     return np.array([d * per_device + min(j, per_device - 1) for d in range(num_devices)
@@ -91,8 +78,7 @@ def _take(tree: Any, rows: np.ndarray) -> Any:
 
 
 class SeedPlacement(NamedTuple):
-    """Where seeds live: `mesh` None is the single-device program, else the seed axis is split over the mesh.
-    The seed axis the programs run holds `num_seeds` seeds padded as `padded_rows` says."""
+    """Where seeds live (`mesh` None: one device) and how they run; the programs see `padded_rows`."""
 
     mesh: Mesh | None = None
     num_seeds: int = 1
@@ -104,7 +90,6 @@ class SeedPlacement(NamedTuple):
 
     @property
     def rows(self) -> np.ndarray:
-        """The real seed of each row of the padded axis."""
         return padded_rows(self.num_seeds, self.num_devices)
 
     @property
@@ -114,7 +99,6 @@ class SeedPlacement(NamedTuple):
         return np.array([int(np.flatnonzero(rows == k)[0]) for k in range(self.num_seeds)])
 
     def jit(self, fn: Callable, in_axes: tuple | int = 0, donate_argnums: int | tuple = ()) -> Callable:
-        """`fn` jitted over the padded seed axis, looped or vmapped as this placement runs seeds."""
         return jit_seeds(fn, in_axes, self.loop, donate_argnums)
 
     @property
@@ -144,8 +128,7 @@ class SeedPlacement(NamedTuple):
 
 def seed_placement(num_seeds: int, num_devices: int = 0, devices: list | None = None,
                    rows: str = "num_seeds", seed_loop: str = "off") -> SeedPlacement:
-    """`num_devices` devices (0: the most of the available ones that split `num_seeds` evenly); `rows` names the
-    row count in errors (a sweep's members: settings x num_seeds); `seed_loop` as `use_seed_loop` reads it."""
+    """`num_devices` devices (0: the most that split `num_seeds` evenly); `rows` names the count in errors."""
     devices = jax.devices() if devices is None else devices
     if num_devices < 0 or num_devices > len(devices):
         raise ConfigError(f"num_devices is {num_devices}, but {len(devices)} {devices[0].platform} device(s) are "

@@ -1,29 +1,11 @@
-"""Hyperparameter sweeps: a grid of settings trained beside the seeds, in one program.
+"""Hyperparameter sweeps: a grid of settings trained beside the seeds, in one program (docs/sweeps.md).
 
     --sweep rebrac.actor_bc_coef=0.001,0.01,0.1 --sweep rebrac.critic_bc_coef=0.01,0.1
 
-Each `--sweep` is one axis, "section.field=v1,v2,..."; the grid is the cartesian product of the axes, the first
-axis varying slowest (`settings`). A sweep run trains grid x num_seeds members in one jitted program: member
-m = setting * num_seeds + k is seed k of setting `setting`, with the seed key PRNGKey(seed + k) that seed k of a
-plain run gets (`member_keys`). The member axis is padded like the seed axis of a plain run (offrl/seeds.py).
-
-A swept value is a per-member array, not a compile-time constant: the member function rebuilds the algorithm
-from a copy of the config whose swept fields are that member's traced scalars (`with_values`), so the losses read
-tracers. Results therefore equal a plain run's with the same values within float rounding, not bit for bit (a
-folded Python constant and a traced scalar round differently). A plain run (no --sweep) never comes here and
-compiles its hyperparameters as constants, as always.
-
-Only fields that a program reads as numbers can vary between members: an algorithm's config class lists them in
-its `sweepable` ClassVar. Integers (sizes, counts, loop lengths), booleans (code switches) and strings that select
-code are rejected when the config is loaded (`check_sweep`), and so is every setting that a plain config with its
-values would fail to validate. MoReBRAC's threshold strings (E_t, E_max, S_t, D_t, l_p: a number or a quantile
-"q0.95") are sweepable: each setting calibrates its thresholds on the real data and the members read them as
-arrays (algorithms/morebrac.py).
-
-The run folder (`offrl.training.train`) keeps one config.yaml, checkpoint and metrics.jsonl for all members and
-writes sweep.json listing the settings, plus one subfolder per setting that reads like an ordinary run folder
-(`setting_folder`): config.yaml with that setting applied, run.json, metrics.jsonl, final_scores.json,
-actor_seed<k>.npz, learning_curve.png.
+The grid is the product of the axes, the first varying slowest; member m = setting * num_seeds + k is seed k of
+that setting, with seed k's key. A swept value is a traced per-member scalar (`with_values`), so a member equals
+a plain run of its setting to float rounding, not bit for bit. Only an algorithm's `sweepable` fields (numbers it
+reads as arrays) may vary; `check_sweep` refuses the rest at load.
 """
 
 from __future__ import annotations
@@ -155,15 +137,13 @@ def setting_folder(index: int, setting: dict[str, Any]) -> str:
 
 
 def setting_config(config: TrainConfig, folder: Path, index: int, setting: dict[str, Any]) -> TrainConfig:
-    """The plain config of one setting of the sweep run in `folder`, as its subfolder records it: the values
-    applied, no sweep, and the subfolder as output_dir / run_name."""
+    """The plain config of one setting, as its subfolder of `folder` records it."""
     return dataclasses.replace(with_values(config, setting), sweep=[], resume="", output_dir=str(folder),
                                run_name=setting_folder(index, setting))
 
 
 def check_sweep(config: TrainConfig) -> None:
-    """The load-time checks of a sweep: syntax, sweepable fields, and every setting validated as a plain config
-    with its values would be (the error names the setting)."""
+    """Syntax, sweepable fields, and every setting validated as a plain config (the error names the setting)."""
     for setting in settings(config):
         try:
             validate_config(with_values(config, setting))

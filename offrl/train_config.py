@@ -24,8 +24,7 @@ class TrainConfig:
     seed: int = 0  # seeds seed, seed + 1, ..., seed + num_seeds - 1 are trained
     num_seeds: int = 1  # independent seeds trained together in one vmapped program
     num_devices: int = 0  # devices the seeds are split over (0: the most that split num_seeds evenly)
-    # seeds one after another (lax.map), so seed k's bits do not depend on num_seeds (offrl/seeds.py), or vmapped
-    # together; auto: the loop on one CPU device, vmap on GPUs
+    # auto | on | off: the seeds one after another, so seed k's bits do not depend on num_seeds (auto: on a CPU)
     seed_loop: str = "auto"
     num_epochs: int = 1000
     updates_per_epoch: int = 1000  # gradient updates inside one jitted epoch
@@ -33,9 +32,8 @@ class TrainConfig:
     eval_every: int = 5  # epochs between evaluations (and checkpoints)
     eval_episodes: int = 10  # episodes per seed
     eval_seed: int = 0  # episode j of every evaluation resets its environment with seed eval_seed + j
-    # Stop at the end of the first epoch that ends past this many minutes of training in this process (compiling
-    # included; a resumed run counts from its resume), then evaluate, checkpoint and write the final outputs with
-    # the updates reached; `--resume` continues to num_epochs. 0: no limit.
+    # Stop after the epoch that ends past this many minutes of this process (compiling included) and write the final
+    # outputs; `--resume` continues to num_epochs. 0: no limit.
     time_limit_minutes: float = 0.0
     normalize_states: bool = True
     output_dir: str = "runs"
@@ -43,15 +41,13 @@ class TrainConfig:
     wandb_mode: str = "offline"  # online | offline | disabled
     wandb_project: str = "morebrac"
     resume: str = ""  # a run folder: continue it from its last checkpoint with its saved config
-    # A hyperparameter grid trained beside the seeds in one program: "section.field=v1,v2,..." per swept field,
-    # repeatable (--sweep rebrac.actor_bc_coef=0.01,0.1 --sweep rebrac.tau=0.005,0.01); docs/sweeps.md
+    # A hyperparameter grid trained beside the seeds: section.field=v1,v2,... per swept field (docs/sweeps.md)
     sweep: list[str] = field(default_factory=list)
 
     algorithm: ClassVar[str] = ""  # the algorithm a subclass trains, as its run folders name it
     # A subclass's dotted fields that, like RESUME_OVERRIDES, change how it runs and not what it trains.
     resume_overrides: ClassVar[tuple[str, ...]] = ()
-    # The dotted fields `--sweep` may vary (offrl/sweep.py): floats that the algorithm reads as arrays, never in
-    # shapes or Python control flow; () for an algorithm without sweeps.
+    # The dotted fields `--sweep` may vary: floats the algorithm reads as arrays, never in shapes or control flow.
     sweepable: ClassVar[tuple[str, ...]] = ()
     # Why a field or a whole section cannot be swept, where its type alone does not say (offrl.sweep.refusal).
     sweep_refusals: ClassVar[dict[str, str]] = {}

@@ -1,17 +1,12 @@
 """The outer training loop every algorithm shares.
 
-An algorithm gives pure per-seed functions (`init(key)`, `epoch(state, data)`); this module vmaps them over seeds
-(the dataset is an unbatched argument, shared by all seeds), jits one whole epoch, and around it does what happens
-between epochs on the host: NaN checks, logging, evaluation, checkpoints, resuming, the time limit and the final
-outputs. The programs run the seed axis padded to at least two rows and, on a CPU, one seed after another
-(`offrl.seeds.SeedPlacement`), so seed k trains to the same bits whatever num_seeds is; everything the loop keeps or
-shows is of the real seeds.
+An algorithm gives pure per-seed functions (`init(key)`, `epoch(state, data)`); this module runs them over the seed
+axis (`offrl.seeds.SeedPlacement`), jits one whole epoch, and between epochs does NaN checks, logging, evaluation,
+checkpoints, resuming, the time limit and the final outputs, all of the real seeds only.
 
-Time limit (`time_limit_minutes`): the run stops at the end of the first epoch that ends past the limit, counted by
-`clock` from the start of `train` in this process (so compiling the first epoch counts, and a resumed run's limit
-counts from its resume). It then evaluates (unless that epoch was just evaluated), checkpoints, and writes the
-final outputs at the updates it reached, with `stopped_at_time_limit` in final_scores.json; `--resume` continues
-it to `num_epochs`.
+Time limit: the run stops at the end of the first epoch that ends past `time_limit_minutes` of this process's
+`train` (compiling included), then evaluates, checkpoints and writes the final outputs at the updates reached, with
+`stopped_at_time_limit` in final_scores.json; `--resume` continues it to `num_epochs`.
 """
 
 from __future__ import annotations
@@ -123,14 +118,9 @@ def train(config: TrainConfig, algorithm: Algorithm, dataset: Dataset, normalize
           data: Any, extra_outputs: dict | None = None, sweep: Sweep | None = None) -> dict:
     """Train all seeds, evaluating and checkpointing every `eval_every` epochs; returns the final scores.
 
-    `data` is whatever the algorithm's epoch reads (a pytree, shared by all seeds); `extra_outputs` are written
-    to the run folder's `extra.json` (world-model reports, calibrated thresholds). With `time_limit_minutes` the
-    run may stop before `num_epochs` (module docstring); the summary then says so.
-
-    With `sweep` (the config's `--sweep` grid, offrl/sweep.py) the rows are the members, settings x seeds, and each
-    setting's rows get their own subfolder of the run folder, written as a plain run's folder; `algorithm` is the
-    plain one of the base config (its policy_params, act and warm-up schedule serve every member). The summary is
-    then {"settings": [each setting's summary with its "values"], "run_dir"}."""
+    `data` is what the epoch reads (shared by all seeds); `extra_outputs` go to the run folder's `extra.json`. With
+    `sweep` the rows are settings x seeds, each setting gets a subfolder like a plain run's, `algorithm` is the base
+    config's (its act and schedule serve every member), and the summary is {"settings": [...], "run_dir"}."""
     validate_config(config)  # the load-time checks, for a config built in Python too
     if config.sweep and sweep is None:
         raise ConfigError(f"--sweep: {algorithm.name} does not support sweeps (docs/sweeps.md)")
@@ -151,8 +141,6 @@ def train(config: TrainConfig, algorithm: Algorithm, dataset: Dataset, normalize
         logs = [Output(run, slice(None)), *finals]
     data = placement.replicated(data)
     init, epoch_fns = programs(algorithm, sweep, values, placement)
-    # The programs run the padded seed axis (offrl/seeds.py: never a batch of one); the rest of the loop sees the
-    # real seeds only (`placement.unpad`).
     state = init(placement.seeds(placement.pad(keys)))
     if config.resume:
         state, start = run.load_checkpoint(placement.unpad(state))
