@@ -1,8 +1,7 @@
 """Evaluation of all seeds' deterministic policies in Gymnasium, stepped together.
 
-Seeds x episodes environments run side by side; each environment step makes one jitted policy call for the whole
-batch. Episode j of every seed resets with seed `eval_seed + j`, so every seed (and every evaluation) faces the
-same start states, and a vmapped run evaluates seed k exactly as a single run of seed k would.
+Seeds x episodes environments step side by side, one jitted policy call per step for the whole batch. Episode j of
+every seed resets with seed `eval_seed + j`, so every seed and every evaluation faces the same start states.
 """
 
 from __future__ import annotations
@@ -59,3 +58,38 @@ class Evaluator:
     def close(self) -> None:
         for env in self.envs:
             env.close()
+
+
+class MJXEvaluator(Evaluator):
+    """The same evaluation in MuJoCo MJX (offrl/mjx_envs.py): every seed's episodes in one jitted program, a
+    `lax.scan` over the time limit with finished episodes masked, from Gymnasium's start state of each episode seed."""
+
+    def __init__(self, spec: EnvSpec, act: Callable, normalizer: StateNormalizer, num_seeds: int,
+                 episodes: int, eval_seed: int = 0, seed_loop: bool = False, max_steps: int | None = None):
+        from offrl.mjx_envs import initial_data, make_mjx_env, observe, reset_state, step
+
+        self.spec, self.num_seeds, self.episodes, self.eval_seed = spec, num_seeds, episodes, eval_seed
+        env = make_mjx_env(spec)
+        qpos, qvel = map(np.stack, zip(*[reset_state(env, eval_seed + j) for j in range(episodes)]))
+        mean, std = jnp.asarray(normalizer.mean), jnp.asarray(normalizer.std)
+
+        def seed_returns(params):
+            start = jax.vmap(lambda q, v: initial_data(env, q, v))(qpos, qvel)
+
+            def one_step(carry, _):
+                data, obs, done, total = carry
+                data, obs, reward, ended = jax.vmap(lambda d, a: step(env, d, a))(data, act(params, (obs - mean) / std))
+                return (data, obs, done | ended, total + jnp.where(done, 0.0, reward)), None
+
+            carry = (start, jax.vmap(lambda d: observe(env, d))(start), jnp.zeros(episodes, bool), jnp.zeros(episodes))
+            return jax.lax.scan(one_step, carry, None, length=max_steps or spec.max_episode_steps)[0][3]
+
+        self._returns = jit_seeds(seed_returns, loop=seed_loop)
+        self._rows = padded_rows(num_seeds)
+
+    def returns(self, policy_params) -> np.ndarray:
+        padded = jax.tree.map(lambda x: x[self._rows], policy_params)
+        return np.asarray(self._returns(padded), np.float64)[:self.num_seeds]
+
+    def close(self) -> None:
+        pass

@@ -100,8 +100,8 @@ def _sweep_of(folder: Path) -> str:
 
 
 # What `--resume DIR` may change: how long the run goes on and how it is run or logged, not what it trains.
-RESUME_OVERRIDES = ("num_epochs", "time_limit_minutes", "eval_every", "num_devices", "scan_unroll", "wandb_mode",
-                    "wandb_project", "world_model.cache_dir", "world_model.lstm_schedule")
+RESUME_OVERRIDES = ("num_epochs", "time_limit_minutes", "eval_every", "eval_backend", "num_devices", "scan_unroll",
+                    "wandb_mode", "wandb_project", "world_model.cache_dir", "world_model.lstm_schedule")
 
 
 def load_config(config_class: type, sections=None, argv: list[str] | None = None, starts_run: bool = True):

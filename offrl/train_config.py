@@ -12,6 +12,7 @@ from offrl.envs import env_spec, parse_dataset_name
 
 WANDB_MODES = ("online", "offline", "disabled")
 SEED_LOOP_MODES = ("auto", "on", "off")
+EVAL_BACKENDS = ("gymnasium", "mjx")
 
 
 @dataclass
@@ -32,6 +33,7 @@ class TrainConfig:
     eval_every: int = 5  # epochs between evaluations (and checkpoints)
     eval_episodes: int = 10  # episodes per seed
     eval_seed: int = 0  # episode j of every evaluation resets its environment with seed eval_seed + j
+    eval_backend: str = "gymnasium"  # gymnasium (MuJoCo C, the reference) | mjx (one jitted program, offrl/mjx_envs.py)
     # Stop after the epoch that ends past this many minutes of this process (compiling included) and write the final
     # outputs; `--resume` continues to num_epochs. 0: no limit.
     time_limit_minutes: float = 0.0
@@ -60,6 +62,7 @@ class TrainConfig:
             raise FieldError("time_limit_minutes", f"must be 0 (no limit) or more, got {self.time_limit_minutes!r}")
         one_of(self, "wandb_mode", WANDB_MODES)
         one_of(self, "seed_loop", SEED_LOOP_MODES)
+        one_of(self, "eval_backend", EVAL_BACKENDS)
         if any(sep and sep in self.run_name for sep in ("/", "\\", os.sep, os.altsep)) or self.run_name in (".", ".."):
             raise FieldError("run_name", f"must be a folder name without path separators (the folder is made in "
                                          f"output_dir), got {self.run_name!r}")

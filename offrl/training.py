@@ -23,7 +23,7 @@ from tqdm.auto import tqdm
 from offrl.cli import ExpectedError
 from offrl.config import ConfigError, validate_config
 from offrl.datasets import Dataset, StateNormalizer, Transitions, dataset_from_arrays, dataset_label, load_dataset
-from offrl.evaluation import Evaluator
+from offrl.evaluation import Evaluator, MJXEvaluator
 from offrl.networks import export_actor
 from offrl.plotting import plot_learning_curve
 from offrl.run_dir import RunDir, RunDirError, read_checkpoint
@@ -163,8 +163,9 @@ def train(config: TrainConfig, algorithm: Algorithm, dataset: Dataset, normalize
         for i, out in enumerate(finals):
             extra = {**(extra_outputs or {}), **(sweep.extras[i] if sweep.extras else {})}
             (out.run.path / "extra.json").write_text(json.dumps(extra, indent=2))
-    evaluator = Evaluator(dataset.spec, algorithm.act, normalizer, rows, config.eval_episodes, config.eval_seed,
-                          placement.loop)
+    evaluator_class = MJXEvaluator if config.eval_backend == "mjx" else Evaluator
+    evaluator = evaluator_class(dataset.spec, algorithm.act, normalizer, rows, config.eval_episodes, config.eval_seed,
+                                placement.loop)
     scores, epoch, stopped = None, start, False
     bar = tqdm(range(start + 1, config.num_epochs + 1), initial=start, total=config.num_epochs,
                desc=f"{algorithm.name} {dataset_label(config)}")
