@@ -25,34 +25,11 @@ import numpy as np
 from offrl.cli import HelpFormatter
 from offrl.envs import env_spec, make_env
 from offrl.mjx_envs import initial_data, make_mjx_env, observe, reset_state, step
-from offrl.policies import RandomPolicy, TanhGaussianPolicy, load_policy
-
-
-def jax_policy(policy):
-    """(act(weights, obs, key) -> action, weights) computing what `policy` computes, deterministically for SAC."""
-    if isinstance(policy, RandomPolicy):
-        return (lambda w, obs, key: jax.random.uniform(key, (policy.action_dim,), minval=-1.0, maxval=1.0)), {}
-    if isinstance(policy, TanhGaussianPolicy):
-        def sac(w, obs, key):
-            h = jax.nn.relu(w["latent_pi_0_weight"] @ obs + w["latent_pi_0_bias"])
-            h = jax.nn.relu(w["latent_pi_2_weight"] @ h + w["latent_pi_2_bias"])
-            return jnp.tanh(w["mu_weight"] @ h + w["mu_bias"])
-        return sac, {k: jnp.asarray(v, jnp.float32) for k, v in policy.w.items()}
-
-    def actor(w, obs, key):
-        h = (obs - w["mean"]) / w["std"]
-        for i, (kernel, bias) in enumerate(w["layers"]):
-            h = h @ kernel + bias
-            h = jax.nn.relu(h) if i < len(w["layers"]) - 1 else h
-        return jnp.tanh(h)
-    return actor, jax.tree.map(lambda x: jnp.asarray(x, jnp.float32),
-                               {"mean": policy.mean, "std": policy.std, "layers": policy.layers})
+from offrl.policies import TanhGaussianPolicy, jax_policy, load_policy
 
 
 def gymnasium_returns(spec, policy, episodes: int) -> np.ndarray:
     env, returns = make_env(spec), []
-    if isinstance(policy, TanhGaussianPolicy):
-        policy.deterministic = True
     for j in range(episodes):
         obs, _ = env.reset(seed=j)
         rng, total, done = np.random.default_rng(j), 0.0, False
@@ -119,6 +96,8 @@ def main(argv=None) -> None:
                 policy = load_policy(path, spec.obs_dim, spec.action_dim)
             except ValueError:  # a policy of another environment's shapes
                 continue
+            if isinstance(policy, TanhGaussianPolicy):
+                policy.deterministic = True
             gym = gymnasium_returns(spec, policy, args.episodes)
             started = time.perf_counter()
             ours = mjx_returns(env, *jax_policy(policy), args.episodes)

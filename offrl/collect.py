@@ -11,6 +11,7 @@ unfinished episode of each worker is marked as a time-out, which is what D4RL's 
 from __future__ import annotations
 
 import argparse
+import functools
 import multiprocessing
 from pathlib import Path
 
@@ -50,20 +51,85 @@ def rollout(env_name: str, policy_name: str, steps: int, noise: float, seed: int
     return {k: np.asarray(v, dtypes.get(k, np.float32)) for k, v in out.items()}
 
 
+def rollout_mjx(env_name: str, policy_name: str, shares: list[int], noise: float, seed: int,
+                episode_steps: int | None = None) -> list[dict[str, np.ndarray]]:
+    """`rollout`'s arrays for each of len(shares) environments stepped side by side in MJX, in one jitted scan.
+    Each resets (Gymnasium's reset noise, drawn from JAX keys) on termination or at the time limit."""
+    import jax
+    import jax.numpy as jnp
+
+    spec = env_spec(env_name)
+    program, weights = _mjx_collector(spec.name, policy_name, noise, episode_steps or spec.max_episode_steps,
+                                      max(shares))
+    keys = jax.vmap(jax.random.PRNGKey)(jnp.arange(len(shares)) + seed * 1000)
+    rows = jax.device_get(program(keys, weights))
+    names = ("observations", "actions", "rewards", "terminals", "timeouts", "next_observations", "qpos", "qvel")
+    parts = []
+    for w, n in enumerate(shares):
+        part = {k: np.array(v[w, :n], bool if k in ("terminals", "timeouts") else np.float32)
+                for k, v in zip(names, rows)}
+        part["timeouts"][-1] |= ~part["terminals"][-1]  # the unfinished last episode, as D4RL marks it
+        parts.append(part)
+    return parts
+
+
+@functools.cache
+def _mjx_collector(env_name: str, policy_name: str, noise: float, limit: int, length: int):
+    """(program(keys [W], weights) -> rows [W, length, ...], weights), compiled once per setting."""
+    import jax
+    import jax.numpy as jnp
+
+    from offrl.mjx_envs import initial_data, make_mjx_env, observe, step
+    from offrl.policies import jax_policy
+
+    spec = env_spec(env_name)
+    env = make_mjx_env(spec)
+    task = env.task
+    act, weights = jax_policy(load_policy(policy_name, spec.obs_dim, spec.action_dim))
+
+    def reset(key):
+        k_pos, k_vel = jax.random.split(key)
+        nq, nv, scale = env.mj_model.nq, env.mj_model.nv, task.reset_noise
+        qpos = env.mj_model.qpos0 + jax.random.uniform(k_pos, (nq,), minval=-scale, maxval=scale)
+        qvel = (scale * jax.random.normal(k_vel, (nv,)) if task.normal_velocity_noise else
+                jax.random.uniform(k_vel, (nv,), minval=-scale, maxval=scale))
+        return initial_data(env, qpos, qvel)
+
+    def env_rollout(key, weights):
+        def one_step(carry, key):
+            data, t = carry
+            k_act, k_noise, k_reset = jax.random.split(key, 3)
+            obs = observe(env, data)
+            action = act(weights, obs, k_act)
+            action = jnp.clip(action + noise * jax.random.normal(k_noise, action.shape), -1.0, 1.0)
+            stepped, next_obs, reward, ended = step(env, data, action)
+            truncated = ~ended & (t + 1 >= limit)
+            after = jax.tree.map(lambda a, b: jnp.where(ended | truncated, a, b), reset(k_reset), stepped)
+            row = (obs, action, reward, ended, truncated, next_obs, data.qpos, data.qvel)
+            return (after, jnp.where(ended | truncated, 0, t + 1)), row
+
+        k_start, k_steps = jax.random.split(key)
+        return jax.lax.scan(one_step, (reset(k_start), jnp.int32(0)), jax.random.split(k_steps, length))[1]
+
+    return jax.jit(jax.vmap(env_rollout, in_axes=(0, None))), weights
+
+
 def _rollout_job(args):
     return rollout(*args)
 
 
 def collect(env: str, policy: str, steps: int, out: str, noise: float = 0.0, workers: int = 1,
-            seed: int = 0, overwrite: bool = True) -> Path:
-    """Collect `steps` transitions with `workers` processes and write them to `out` (D4RL's layout); an existing
-    `out` is replaced only with `overwrite` (the command line's `--overwrite`)."""
+            seed: int = 0, overwrite: bool = True, backend: str = "gymnasium") -> Path:
+    """Collect `steps` transitions with `workers` processes (with `backend` mjx: environments in one program) and
+    write them to `out` (D4RL's layout); an existing `out` is replaced only with `overwrite`."""
     if steps < 2:
         raise ConfigError(f"--steps must be at least 2, got {steps}")
     if workers < 1:
         raise ConfigError(f"--workers must be at least 1, got {workers}")
     if not noise >= 0:
         raise ConfigError(f"--noise is the std of the action noise and must be 0 or more, got {noise}")
+    if backend not in ("gymnasium", "mjx"):
+        raise ConfigError(f"--backend must be gymnasium or mjx, got {backend!r}")
     if not overwrite and Path(out).exists():
         raise ConfigError(f"--out {out} exists: add --overwrite to replace it, or write to another file")
     try:
@@ -76,7 +142,9 @@ def collect(env: str, policy: str, steps: int, out: str, noise: float = 0.0, wor
         raise ConfigError(f"--policy: {error}") from None
     shares = [steps // workers + (w < steps % workers) for w in range(workers)]
     jobs = [(spec.name, policy, n, noise, seed * 1000 + w) for w, n in enumerate(shares) if n > 0]
-    if len(jobs) == 1:
+    if backend == "mjx":
+        parts = rollout_mjx(spec.name, policy, [n for _, _, n, _, _ in jobs], noise, seed)
+    elif len(jobs) == 1:
         parts = [_rollout_job(jobs[0])]
     else:
         with multiprocessing.get_context("spawn").Pool(len(jobs)) as pool:
@@ -90,7 +158,7 @@ def collect(env: str, policy: str, steps: int, out: str, noise: float = 0.0, wor
                                           "next_observations")},
                 "infos/qpos": arrays["qpos"], "infos/qvel": arrays["qvel"], "metadata/env": spec.gym_id,
                 "metadata/policy": str(policy), "metadata/noise": noise, "metadata/seed": seed,
-                "metadata/workers": len(jobs)}
+                "metadata/workers": len(jobs), "metadata/backend": backend}
     with h5py.File(path, "w") as f:
         for key, value in datasets.items():
             f.create_dataset(key, data=value, track_times=False)
@@ -104,12 +172,14 @@ def main(argv=None) -> None:
     parser.add_argument("--steps", type=int, required=True, help="number of transitions to collect")
     parser.add_argument("--out", required=True, help="hdf5 file to write")
     parser.add_argument("--noise", type=float, default=0.0, help="std of Gaussian action noise")
-    parser.add_argument("--workers", type=int, default=1, help="parallel collector processes")
+    parser.add_argument("--workers", type=int, default=1, help="parallel collector processes (mjx: environments)")
+    parser.add_argument("--backend", default="gymnasium", choices=["gymnasium", "mjx"],
+                        help="gymnasium (MuJoCo C, one process per worker) or mjx (all workers in one JAX program)")
     parser.add_argument("--seed", type=int, default=0, help="worker w of the run draws from seed * 1000 + w")
     parser.add_argument("--overwrite", action="store_true", help="replace --out if it exists")
     args = parser.parse_args(argv)
     path = collect(args.env, args.policy, args.steps, args.out, args.noise, args.workers, args.seed,
-                   overwrite=args.overwrite)
+                   overwrite=args.overwrite, backend=args.backend)
     with h5py.File(path, "r") as f:
         arrays = {k: f[k][()] for k in ("rewards", "terminals", "timeouts")}
     returns = episode_returns(arrays)

@@ -1,4 +1,4 @@
-"""Behaviour policies in plain numpy for the dataset collector (no JAX needed to make data).
+"""Behaviour policies for the dataset collector, in plain numpy (no JAX needed to make data) and, for MJX, in JAX.
 
 Three kinds: uniform random actions; a tanh-squashed Gaussian MLP stored as npz (the SAC format: weights in
 (out, in) layout under `latent_pi_0_weight`, ..., `mu_weight`, `log_std_weight`); and this project's own actors,
@@ -94,3 +94,31 @@ def load_policy(policy: str, obs_dim: int, action_dim: int):
         raise ValueError(f"{policy}: the policy maps {loaded.obs_dim} observations to {loaded.action_dim} actions, "
                          f"but the environment has {obs_dim} and {action_dim}")
     return loaded
+
+
+def jax_policy(policy) -> tuple:
+    """(act(weights, obs, key) -> action, weights): `policy` in JAX, SAC sampling unless it is deterministic."""
+    import jax
+    import jax.numpy as jnp
+
+    if isinstance(policy, RandomPolicy):
+        return (lambda w, obs, key: jax.random.uniform(key, (policy.action_dim,), minval=-1.0, maxval=1.0)), {}
+    if isinstance(policy, TanhGaussianPolicy):
+        def sac(w, obs, key):
+            h = jax.nn.relu(w["latent_pi_0_weight"] @ obs + w["latent_pi_0_bias"])
+            h = jax.nn.relu(w["latent_pi_2_weight"] @ h + w["latent_pi_2_bias"])
+            mu = w["mu_weight"] @ h + w["mu_bias"]
+            if not policy.deterministic:
+                log_std = jnp.clip(w["log_std_weight"] @ h + w["log_std_bias"], -20.0, 2.0)
+                mu = mu + jnp.exp(log_std) * jax.random.normal(key, mu.shape)
+            return jnp.tanh(mu)
+        return sac, {k: jnp.asarray(v, jnp.float32) for k, v in policy.w.items()}
+
+    def actor(w, obs, key):
+        h = (obs - w["mean"]) / w["std"]
+        for i, (kernel, bias) in enumerate(w["layers"]):
+            h = h @ kernel + bias
+            h = jax.nn.relu(h) if i < len(w["layers"]) - 1 else h
+        return jnp.tanh(h)
+    return actor, jax.tree.map(lambda x: jnp.asarray(x, jnp.float32),
+                               {"mean": policy.mean, "std": policy.std, "layers": policy.layers})

@@ -4,7 +4,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from offrl.collect import collect, main
+from offrl.collect import collect, main, rollout_mjx
 from offrl.networks import DeterministicActor, export_actor
 from offrl.policies import SAC_KEYS, TanhGaussianPolicy, load_policy
 
@@ -128,3 +128,23 @@ def test_the_command_refuses_to_overwrite_a_file_or_to_take_a_negative_noise(tmp
         assert f["rewards"].shape == (20,)
     with pytest.raises(ConfigError, match="--noise is the std"):
         main(["--env", "hopper", "--steps", "20", "--out", str(tmp_path / "other.hdf5"), "--noise", "-0.3"])
+
+
+def test_mjx_collection_follows_d4rls_layout_and_repeats_byte_for_byte(tmp_path):
+    """`--backend mjx`: the workers' environments in one program (halfcheetah: the quickest MJX task to compile).
+    With a 12-step time limit episodes end inside each share: time-outs there and at each share's end, and the next
+    observation is the following row's within an episode; a second collection of the same seed is the same file."""
+    parts = rollout_mjx("halfcheetah", "random", [30, 29], 0.1, 0, episode_steps=12)
+    for part, n in zip(parts, (30, 29)):
+        assert part["observations"].shape == (n, 17) and part["qpos"].shape == (n, 9)
+        np.testing.assert_array_equal(np.flatnonzero(part["timeouts"]), [11, 23, n - 1])
+        inside = np.flatnonzero(~part["timeouts"][:-1])
+        np.testing.assert_array_equal(part["next_observations"][inside], part["observations"][inside + 1])
+        assert np.abs(part["actions"]).max() <= 1 and part["actions"].std() > 0.5
+    a, b = tmp_path / "a.hdf5", tmp_path / "b.hdf5"
+    for path in (a, b):
+        collect("halfcheetah", "random", 40, str(path), workers=2, seed=4, backend="mjx")
+    assert a.read_bytes() == b.read_bytes()
+    with h5py.File(a) as f:
+        assert f["metadata/backend"][()].decode() == "mjx" and f["observations"].shape == (40, 17)
+        assert f["timeouts"][19] and f["timeouts"][39] and not f["terminals"][()].any()
