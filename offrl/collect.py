@@ -1,11 +1,12 @@
-"""Make a D4RL-format dataset by rolling a behaviour policy in Gymnasium.
+"""Make a D4RL-format dataset by rolling a behaviour policy in Gymnasium, or in MuJoCo MJX (`--backend mjx`).
 
     python -m offrl.collect --env hopper --policy random --steps 100000 --out hopper_random.hdf5
     python -m offrl.collect --env hopper --policy sac_hopper.npz --steps 1000000 --noise 0.1 --workers 8 --out f.hdf5
 
-Each worker runs its own environment with its own seed and collects its share of steps; their arrays are
-concatenated. Episodes end on termination (`terminals`) or the 1000-step time limit (`timeouts`); the last,
-unfinished episode of each worker is marked as a time-out, which is what D4RL's loaders expect.
+Each worker runs its own environment with its own seed and collects its share of steps (with mjx, the workers'
+environments step side by side in one jitted program); their arrays are concatenated. Episodes end on
+termination (`terminals`) or the 1000-step time limit (`timeouts`); the last, unfinished episode of each worker is
+marked as a time-out, which is what D4RL's loaders expect.
 """
 
 from __future__ import annotations
