@@ -54,11 +54,31 @@ def normalized_score(spec: EnvSpec, episode_return):
     return 100.0 * (episode_return - spec.random_score) / (spec.expert_score - spec.random_score)
 
 
+# MuJoCo 4 warns about this attribute of Gymnasium's half_cheetah.xml each time the file is compiled (once per
+# environment: 30 lines for one evaluator); it does not change the model Gymnasium's v4 task has always used.
+_KNOWN_MODEL_WARNINGS = ("compiler attribute 'settotalmass' is deprecated",)
+
+
+def _print_model_warning(message: str) -> None:
+    import sys
+
+    if not message.startswith(_KNOWN_MODEL_WARNINGS):
+        print(f"WARNING: {message}\n", file=sys.stderr, flush=True)  # MuJoCo's own format
+
+
+def quiet_known_model_warnings() -> None:
+    """Leave out MuJoCo's known warnings about the installed task files; every other warning is printed."""
+    import mujoco
+
+    mujoco.set_mju_user_warning(_print_model_warning)
+
+
 def make_env(spec: EnvSpec):
     import warnings
 
     import gymnasium as gym  # imported late: MuJoCo is needed only where environments are stepped
 
+    quiet_known_model_warnings()
     with warnings.catch_warnings():  # Gymnasium deprecates v4 in favour of v5; v4 is D4RL's MDP
         warnings.simplefilter("ignore")
         return gym.make(spec.gym_id)

@@ -17,7 +17,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from offrl.envs import EnvSpec
+from offrl.envs import EnvSpec, quiet_known_model_warnings
 
 
 @dataclass(frozen=True)
@@ -61,6 +61,7 @@ def make_mjx_env(spec: EnvSpec) -> MJXEnv:
     from mujoco import mjx
 
     task = TASKS[spec.name]
+    quiet_known_model_warnings()
     model = mujoco.MjModel.from_xml_path(os.path.join(os.path.dirname(gymnasium.__file__), "envs", "mujoco",
                                                       "assets", task.xml))
     return MJXEnv(spec, task, model, mjx.put_model(model))

@@ -39,6 +39,19 @@ def tiny_actor_params(seeds: int):
     return ac, params
 
 
+def test_only_the_known_model_warning_is_left_out(capfd):
+    import mujoco
+
+    make_env(env_spec("halfcheetah")).close()  # compiles half_cheetah.xml, whose settotalmass MuJoCo 4 deprecates
+    assert "settotalmass" not in capfd.readouterr().err
+    model = mujoco.MjModel.from_xml_string(
+        '<mujoco><worldbody><body><joint type="slide"/><geom size=".1"/></body></worldbody></mujoco>')
+    data = mujoco.MjData(model)
+    data.qvel[:] = np.nan
+    mujoco.mj_step(model, data)  # any other warning, such as this instability, is still printed
+    assert "WARNING: Nan, Inf or huge value" in capfd.readouterr().err
+
+
 def test_evaluation_is_deterministic_and_per_seed():
     ac, params = tiny_actor_params(3)
     norm = StateNormalizer.identity(11)
