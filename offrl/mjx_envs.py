@@ -5,6 +5,8 @@ resets): here the XML is the installed gymnasium's, and frame skip, observation 
 clipped to +/-10 where Gymnasium clips), reward terms, health rules, reset noise (drawn by Gymnasium's own
 generator for a seed) and the 1000-step limit are Gymnasium's. MJX computes in float32 with its own solver, so a
 trajectory follows MuJoCo C closely over its first steps and then drifts apart as contacts amplify the rounding.
+The physics' matrix products are traced at full float32 precision: JAX's default lets a GPU round their inputs to
+TF32 (10-bit mantissas), which would make the device's physics coarser than the CPU's that the parity page checks.
 """
 
 from __future__ import annotations
@@ -78,12 +80,16 @@ def reset_state(env: MJXEnv, seed: int) -> tuple[np.ndarray, np.ndarray]:
     return qpos, np.zeros(env.mj_model.nv) + noise
 
 
+PHYSICS_PRECISION = "highest"
+
+
 def initial_data(env: MJXEnv, qpos, qvel):
     """The MJX state of a reset to (qpos, qvel), as Gymnasium's set_state leaves it (mj_forward)."""
     from mujoco import mjx
 
     data = mjx.make_data(env.model).replace(qpos=jnp.asarray(qpos, jnp.float32), qvel=jnp.asarray(qvel, jnp.float32))
-    return mjx.forward(env.model, data)
+    with jax.default_matmul_precision(PHYSICS_PRECISION):
+        return mjx.forward(env.model, data)
 
 
 def observe(env: MJXEnv, data) -> jax.Array:
@@ -111,7 +117,9 @@ def step(env: MJXEnv, data, action) -> tuple:
     from mujoco import mjx
 
     x_before = data.qpos[0]
-    data = jax.lax.fori_loop(0, env.task.frame_skip, lambda _, d: mjx.step(env.model, d), data.replace(ctrl=action))
+    with jax.default_matmul_precision(PHYSICS_PRECISION):
+        data = jax.lax.fori_loop(0, env.task.frame_skip, lambda _, d: mjx.step(env.model, d),
+                                 data.replace(ctrl=action))
     reward = ((data.qpos[0] - x_before) / env.dt + env.task.healthy_reward
               - env.task.ctrl_cost * jnp.sum(jnp.square(action)))
     return data, observe(env, data), reward, terminated(env, data)

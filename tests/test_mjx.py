@@ -70,3 +70,16 @@ def test_the_evaluator_returns_gymnasiums_returns():
             lengths.append(t + 1)
     assert min(lengths) < 80  # some episode ended early, so the masking is exercised
     np.testing.assert_allclose(got, expected, rtol=2e-3, atol=0.05)
+
+
+def test_the_physics_is_traced_at_full_float32_precision():
+    # JAX lets a GPU run default-precision products in TF32; a CPU cannot show it in numbers, only in the program
+    import re
+
+    env = make_mjx_env(ENV_SPECS["hopper"])
+    qpos, qvel = reset_state(env, 0)
+    data = jax.jit(lambda q, v: initial_data(env, q, v))(qpos, qvel)
+    for program in (jax.jit(lambda q, v: initial_data(env, q, v)).lower(qpos, qvel),
+                    jax.jit(lambda d, a: step(env, d, a)).lower(data, jnp.zeros(3))):
+        dots = re.findall(r"stablehlo\.dot_general .*", program.as_text())
+        assert dots and all("precision = [HIGHEST, HIGHEST]" in dot for dot in dots)
