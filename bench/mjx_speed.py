@@ -1,11 +1,13 @@
 """Evaluation and collection time per backend, Gymnasium (MuJoCo C) against MJX, on this machine.
 
-    python bench/mjx_speed.py --env halfcheetah --seeds 3 --episodes 10 --collect_steps 1000000 --workers 16
+    python bench/mjx_speed.py --env halfcheetah --seeds 3 --episodes 10 --collect_steps 1000000 --workers 16 \
+        [--mjx_workers 1000]
 
 Evaluation: `--seeds` x `--episodes` episodes of a zero-weight actor (action 0 everywhere; on halfcheetah, which
 never terminates, every episode runs the 1000-step limit), timed twice per backend: the first MJX call includes
 compiling. Collection: `--collect_steps` random transitions with `--workers` processes (gymnasium) or
-environments in one program (mjx), compiling included.
+`--mjx_workers` environments in one program (mjx; default `--workers`), compiling included. A GPU steps
+thousands of environments side by side as fast as a few, so it wants many; two CPU cores want few.
 """
 
 from __future__ import annotations
@@ -38,6 +40,7 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=10)
     parser.add_argument("--collect_steps", type=int, default=1_000_000)
     parser.add_argument("--workers", type=int, default=16)
+    parser.add_argument("--mjx_workers", type=int, help="environments of the mjx collector (default: --workers)")
     args = parser.parse_args()
     spec, device = env_spec(args.env), jax.devices()[0]
     print(f"device: {device.platform} {device.device_kind}; {args.env}\n")
@@ -50,15 +53,10 @@ def main() -> None:
         first, returns = timed(lambda evaluator=evaluator: evaluator.returns(weights))
         again, _ = timed(lambda evaluator=evaluator: evaluator.returns(weights))
         print(f"| {name} | {first:.1f} | {again:.1f} | {np.mean(returns):.1f} |", flush=True)
-    print(f"\n| backend | collecting {args.collect_steps:,} random steps, {args.workers} workers: s | steps/s |\n"
-          f"|---|--:|--:|")
+    workers = {"gymnasium": args.workers, "mjx": args.mjx_workers or args.workers}
+    print(f"\n| backend | collecting {args.collect_steps:,} random steps: workers | s | steps/s |\n|---|--:|--:|--:|")
     with tempfile.TemporaryDirectory() as folder:
-        for backend in ("gymnasium", "mjx"):
-            seconds, _ = timed(lambda backend=backend: collect(args.env, "random", args.collect_steps,
-                                                               f"{folder}/{backend}.hdf5", workers=args.workers,
-                                                               backend=backend))
-            print(f"| {backend} | {seconds:.1f} | {args.collect_steps / seconds:,.0f} |", flush=True)
-
-
-if __name__ == "__main__":
-    main()
+        for backend, count in workers.items():
+            seconds, _ = timed(lambda backend=backend, count=count: collect(
+                args.env, "random", args.collect_steps, f"{folder}/{backend}.hdf5", workers=count, backend=backend))
+            print(f"| {backend} | {count} | {seconds:.1f} | {args.collect_steps / seconds:,.0f} |", flush=True)

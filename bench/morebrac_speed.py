@@ -4,6 +4,7 @@
         [--epochs 5] [--rollouts 10000 50000] [any morebrac.py override, e.g. --num_seeds 3]
     python bench/morebrac_speed.py --cost --env hopper [overrides]    # XLA's FLOP counts, no data, no timing
     python bench/morebrac_speed.py --memory 0 5 2 --env hopper        # a synthesis round's memory per seed
+    python bench/morebrac_speed.py --breakdown --env hopper           # a round step's parts against an update
 
 The world model is the config's `world_model` (trained first if not cached). Both algorithms run `--epochs` timed
 jitted epochs after a compiling warm-up with the same seeds, updates and batch size, evaluation excluded;
@@ -14,6 +15,8 @@ timed per `--rollouts` count and sensitivity scope in `--scopes`; candidates are
 (freshly initialised weights), per ReBRAC update, a hybrid epoch's synthesis as a multiple of its updates, and one
 synthesis round with reset against window starts. `--memory` prints XLA's temporary buffer size of one seed's
 synthesis round per perturbation batch: what each seed adds to a hybrid epoch, so how many seeds fit on a card.
+`--breakdown` times, for one seed with fresh weights and no data, each vetting check of a round step beside the bare
+prediction, the whole step, its buffer writes and a ReBRAC update: where a hybrid epoch's time goes.
 """
 
 import argparse
@@ -30,6 +33,7 @@ from algorithms import morebrac, rebrac
 from offrl.cli import HelpFormatter
 from offrl.datasets import load_arrays
 from offrl.envs import env_spec
+from offrl.replay import RingBuffer
 from offrl.run_dir import load_config
 from offrl.seeds import seed_keys
 from offrl.training import load_training_data
@@ -66,27 +70,38 @@ def print_costs(config: morebrac.MoReBRACConfig, scopes: list[str]) -> None:
     print_round_costs(config, spec, wm)
 
 
-def print_round_costs(config: morebrac.MoReBRACConfig, spec: WorldModelSpec, wm) -> None:
-    """XLA's FLOPs and bytes of one synthesis round's scan step, reset against window starts."""
-    env, p = env_spec(config.env), config.morebrac
+def round_inputs(config: morebrac.MoReBRACConfig, rows: int):
+    """Made-up trajectories (episodes of 100 rows), a fresh actor, its view and numeric thresholds: what a
+    synthesis round's cost needs, no data or training."""
+    env = env_spec(config.env)
     rng = np.random.default_rng(0)
-    rows = 10 * COST_CANDIDATES
     arrays = {"observations": rng.standard_normal((rows, env.obs_dim)),
               "actions": rng.uniform(-1, 1, (rows, env.action_dim)), "rewards": rng.standard_normal(rows),
-              "terminals": np.zeros(rows), "timeouts": np.arange(rows) % 100 == 99}  # episodes of 100 rows
+              "terminals": np.zeros(rows), "timeouts": np.arange(rows) % 100 == 99}
     traj = make_trajectories(trajectory_arrays(arrays), np.zeros(env.obs_dim), np.ones(env.obs_dim))
     ac = rebrac.ActorCritic.create(config.rebrac, env.action_dim)
     params = ac.init(jax.random.PRNGKey(0), env.obs_dim, env.action_dim).actor.params
     policy = PolicyView(ac.actor.apply, jnp.zeros(env.obs_dim), jnp.ones(env.obs_dim))
     thresholds = Thresholds(*(jnp.float32(x) for x in (1.0, 2.0, 1.0, 1.0, 0.5)))
+    return traj, policy, params, thresholds
+
+
+def round_program(policy: PolicyView, settings):
+    """One synthesis round, jitted with everything it reads as arguments (as training passes them)."""
+    return jax.jit(lambda sim, traj, params, key, live: synthesize(sim, traj, policy, params, key, settings, live))
+
+
+def print_round_costs(config: morebrac.MoReBRACConfig, spec: WorldModelSpec, wm) -> None:
+    """XLA's FLOPs and bytes of one synthesis round's scan step, reset against window starts."""
+    env, p = env_spec(config.env), config.morebrac
+    traj, policy, params, thresholds = round_inputs(config, 10 * COST_CANDIDATES)
     costs = {}
     for start in ("reset", "window"):
         q = dataclasses.replace(p, rollouts=COST_CANDIDATES, rollout_start=start)
         settings = morebrac.rollout_settings(q, thresholds, env)
         live = Rollouts.fresh(spec.dynamics, settings.live_rollouts)
-        round_ = jax.jit(lambda sim, traj, params, key, live, settings=settings: synthesize(
-            sim, traj, policy, params, key, settings, live))
-        costs[start] = compiled_cost(round_.lower(Simulator(spec, env, wm), traj, params, jax.random.PRNGKey(0), live))
+        costs[start] = compiled_cost(round_program(policy, settings).lower(
+            Simulator(spec, env, wm), traj, params, jax.random.PRNGKey(0), live))
     print("| rollout start | GFLOP per round step | MB accessed per round step |\n|---|---|---|")
     for start, cost in costs.items():
         print(f"| {start} | {cost['flops'] / 1e9:.3f} | {cost['bytes accessed'] / 1e6:.1f} |")
@@ -99,24 +114,95 @@ def print_round_memory(config: morebrac.MoReBRACConfig, batches: list[int]) -> N
     env, p, cfg = env_spec(config.env), config.morebrac, config.world_model
     spec = WorldModelSpec(dynamics_spec(cfg, env.obs_dim, env.action_dim), cfg.vae_hidden)
     sim = Simulator(spec, env, initial_world_model(spec))
-    rng, rows = np.random.default_rng(0), 2 * p.rollouts
-    arrays = {"observations": rng.standard_normal((rows, env.obs_dim)),
-              "actions": rng.uniform(-1, 1, (rows, env.action_dim)), "rewards": rng.standard_normal(rows),
-              "terminals": np.zeros(rows), "timeouts": np.arange(rows) % 100 == 99}
-    traj = make_trajectories(trajectory_arrays(arrays), np.zeros(env.obs_dim), np.ones(env.obs_dim))
-    ac = rebrac.ActorCritic.create(config.rebrac, env.action_dim)
-    params = ac.init(jax.random.PRNGKey(0), env.obs_dim, env.action_dim).actor.params
-    policy = PolicyView(ac.actor.apply, jnp.zeros(env.obs_dim), jnp.ones(env.obs_dim))
-    thresholds = Thresholds(*(jnp.float32(x) for x in (1.0, 2.0, 1.0, 1.0, 0.5)))
+    traj, policy, params, thresholds = round_inputs(config, 2 * p.rollouts)
     print(f"| perturbation_batch | GiB per seed ({p.rollouts} {p.rollout_start} rollouts, {p.perturbations} "
           f"perturbations, scope {p.sensitivity_scope}) |\n|---|---|")
     for batch in batches:
         settings = morebrac.rollout_settings(dataclasses.replace(p, perturbation_batch=batch), thresholds, env)
         live = Rollouts.fresh(spec.dynamics, settings.live_rollouts)
-        round_ = jax.jit(lambda sim, traj, params, key, live, settings=settings: synthesize(
-            sim, traj, policy, params, key, settings, live))
-        memory = round_.lower(sim, traj, params, jax.random.PRNGKey(0), live).compile().memory_analysis()
-        print(f"| {batch} | {memory.temp_size_in_bytes / 2**30:.2f} |", flush=True)
+        lowered = round_program(policy, settings).lower(sim, traj, params, jax.random.PRNGKey(0), live)
+        print(f"| {batch} | {lowered.compile().memory_analysis().temp_size_in_bytes / 2**30:.2f} |", flush=True)
+
+
+def median_seconds(fn, *args, repeats: int) -> float:
+    """The median wall-clock of `repeats` calls of a jitted `fn` after one that compiles."""
+    jax.block_until_ready(fn(*args))
+    times = []
+    for _ in range(repeats):
+        tic = time.perf_counter()
+        jax.block_until_ready(fn(*args))
+        times.append(time.perf_counter() - tic)
+    return float(np.median(times))
+
+
+def print_breakdown(config: morebrac.MoReBRACConfig, repeats: int) -> None:
+    """Where one seed's hybrid epoch goes: the wall-clock of a round step's vetting parts, each alone beside the
+    prediction, of the whole round step and its buffer writes, and of a ReBRAC update (`updates_per_epoch` of them
+    timed together), all with fresh weights (the time does not depend on them), then a round and the updates until
+    the next summed from these parts."""
+    env, p, cfg = env_spec(config.env), config.morebrac, config.world_model
+    spec = WorldModelSpec(dynamics_spec(cfg, env.obs_dim, env.action_dim), cfg.vae_hidden)
+    wm, b, n = initial_world_model(spec), p.rollouts, spec.dynamics.history
+    rng = np.random.default_rng(0)
+    window = (jnp.asarray(rng.standard_normal((b, n, env.obs_dim)), jnp.float32),
+              jnp.asarray(rng.uniform(-1, 1, (b, n, env.action_dim)), jnp.float32), jnp.zeros((b, n)),
+              zero_hidden(spec.dynamics, (b,)), jax.random.PRNGKey(0))
+    every = morebrac.vetting_switches(p)
+    alone = dataclasses.replace(every, vae=False, sensitivity=False, mc_dropout=False, reward_penalty=False)
+    variants = {"prediction (encoder, refinement, decoding)": alone,
+                "+ VAE score": dataclasses.replace(alone, vae=True),
+                f"+ MC dropout ({p.mc_passes} passes)": dataclasses.replace(alone, mc_dropout=True),
+                f"+ sensitivity, scope last ({p.perturbations} perturbations)":
+                    dataclasses.replace(alone, sensitivity=True, sensitivity_scope="last"),
+                f"+ sensitivity, scope window ({p.perturbations} perturbations)":
+                    dataclasses.replace(alone, sensitivity=True, sensitivity_scope="window"),
+                f"every check of the config (scope {p.sensitivity_scope})": every}
+    seconds = {}
+    for name, switches in variants.items():
+        vet = jax.jit(lambda wm, *w, switches=switches: candidate_statistics(spec, wm, *w, switches))
+        seconds[name] = median_seconds(vet, wm, *window, repeats=repeats)
+
+    traj, policy, params, thresholds = round_inputs(config, 2 * b)
+    settings = dataclasses.replace(morebrac.rollout_settings(p, thresholds, env), horizon=1)
+    live = Rollouts.fresh(spec.dynamics, settings.live_rollouts)
+    one_step = round_program(policy, settings)
+    sim = Simulator(spec, env, wm)
+    step = median_seconds(one_step, sim, traj, params, jax.random.PRNGKey(0), live, repeats=repeats)
+    # A round writes its B x H rows to both buffers at once, in place (the buffers live in the epoch's carry).
+    batch = one_step(sim, traj, params, jax.random.PRNGKey(0), live)[0]
+    rows = jax.tree.map(lambda x: jnp.concatenate([x] * p.rollout_length), (batch.transitions, batch.valid))
+    write = jax.jit(lambda buffers, rows: tuple(buffer.add(*rows) for buffer in buffers), donate_argnums=0)
+    buffers = tuple(RingBuffer.empty(c, env.obs_dim, env.action_dim)
+                    for c in (p.synthetic_capacity, p.salient_capacity))
+    times = []
+    for k in range(repeats + 1):  # the first call compiles
+        tic = time.perf_counter()
+        buffers = jax.block_until_ready(write(buffers, rows))
+        times.append(time.perf_counter() - tic)
+    writes = float(np.median(times[1:]))
+
+    ac = rebrac.ActorCritic.create(config.rebrac, env.action_dim)
+    agent = ac.init(jax.random.PRNGKey(0), env.obs_dim, env.action_dim)
+    updates = rebrac.make_epoch(ac, config.updates_per_epoch, config.scan_unroll)
+    data = random_dataset(10 * config.rebrac.batch_size, env.obs_dim, env.action_dim)
+    update = median_seconds(jax.jit(updates), agent, data, repeats=max(1, repeats // 3)) / config.updates_per_epoch
+
+    device = jax.devices()[0]
+    print(f"device: {device.platform} {device.device_kind}; one seed; {b} candidates per round step; ReBRAC batch "
+          f"{config.rebrac.batch_size}\n")
+    base = seconds["prediction (encoder, refinement, decoding)"]
+    print("| part of a round step | ms | beyond the prediction, ms |\n|---|--:|--:|")
+    for name, t in seconds.items():
+        print(f"| {name} | {1e3 * t:.1f} | {'' if t is base else f'{1e3 * (t - base):.1f}'} |")
+    print(f"| the whole round step ({p.rollout_start} starts: restart, acting, vetting, statistics) | "
+          f"{1e3 * step:.1f} | |")
+    print(f"| writing a round's {b} x {p.rollout_length} rows to the synthetic and salient buffers | "
+          f"{1e3 * writes:.1f} | |")
+    print(f"| one ReBRAC update | {1e3 * update:.2f} | |")
+    synthesis, updating = p.rollout_length * step + writes, p.synth_every * update
+    print(f"\nsummed per round at the config's cadence: {p.rollout_length} steps of {b} rollouts take "
+          f"{synthesis:.2f} s, the {p.synth_every} updates until the next round {updating:.2f} s, so a hybrid epoch "
+          f"takes about {1 + synthesis / updating:.2f}x a ReBRAC epoch (the hybrid batches' sampling not counted)")
 
 
 def main() -> None:
@@ -127,6 +213,9 @@ def main() -> None:
     parser.add_argument("--starts", nargs="+", default=["reset", "window"], choices=["reset", "window"],
                         help="the rollout starts whose hybrid epochs are timed")
     parser.add_argument("--cost", action="store_true", help="print XLA's FLOP counts instead of timing")
+    parser.add_argument("--breakdown", action="store_true",
+                        help="time a round step's parts and a ReBRAC update, one seed, fresh weights, no data")
+    parser.add_argument("--repeats", type=int, default=5, help="timed calls per part in --breakdown")
     parser.add_argument("--memory", type=int, nargs="+", metavar="BATCH",
                         help="print a synthesis round's temporary memory per seed at these perturbation batches "
                              "instead of timing (0: all perturbations at once)")
@@ -136,6 +225,8 @@ def main() -> None:
         return print_costs(config, args.scopes)
     if args.memory:
         return print_round_memory(config, args.memory)
+    if args.breakdown:
+        return print_breakdown(config, args.repeats)
     loaded = load_arrays(config.dataset, config.dataset_path, config.env)
     wm, wm_spec, _report, _ = world_model_for(config, config.world_model, loaded=loaded)
     dataset, normalizer, offline = load_training_data(config, loaded)
