@@ -60,3 +60,7 @@ def main() -> None:
             seconds, _ = timed(lambda backend=backend, count=count: collect(
                 args.env, "random", args.collect_steps, f"{folder}/{backend}.hdf5", workers=count, backend=backend))
             print(f"| {backend} | {count} | {seconds:.1f} | {args.collect_steps / seconds:,.0f} |", flush=True)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,5 +1,5 @@
-"""The runtime's modules import each other in layers: no circle among offrl's files, even through imports inside
-functions (which would hide one until the function runs)."""
+"""The layout: offrl's modules import each other in layers (no circle, even through imports inside functions,
+which would hide one until the function runs), and every script that defines main() calls it."""
 
 import ast
 from pathlib import Path
@@ -38,3 +38,14 @@ def test_offrl_has_no_import_circle():
     for module in sorted(graph):
         visit(module)
     assert graph["training"] >= {"config", "run_dir", "sweep", "seeds"}  # the walk saw the real imports
+
+
+def test_every_script_that_defines_main_runs_it():
+    # a script whose main() is never called exits 0 having done nothing
+    root = OFFRL.parent
+    for path in [*root.glob("bench/*.py"), *root.glob("experiments/*.py"), *root.glob("algorithms/*.py"),
+                 *OFFRL.glob("*.py")]:
+        tree = ast.parse(path.read_text())
+        if any(isinstance(node, ast.FunctionDef) and node.name == "main" for node in tree.body):
+            guards = [node for node in tree.body if isinstance(node, ast.If) and "__main__" in ast.unparse(node.test)]
+            assert guards and "main(" in ast.unparse(guards[-1]), f"{path.relative_to(root)}: main() is never called"
