@@ -9,7 +9,8 @@ Real episodes: the actor's deterministic action in Gymnasium, episode j reset wi
 config's reset-start synthesis (its rollouts x rollout_length steps per round, carried across `--rounds` rounds)
 with every filter as configured, but the actor's actions without exploration noise, so that both follow the same
 policy. A model rollout ends at a predicted fall (Gymnasium's termination rule on the predicted state), at a
-truncation (p > E_max, or a non-finite prediction) or at the time limit. `config` is the config's own E_max, a
+truncation (p > E_max, or a non-finite prediction) or at the time limit; "falls accepted" is the share of its
+predicted falls whose transition passed every filter into the synthetic buffer. `config` is the config's own E_max, a
 quantile such as `q0.999` is calibrated on the training data as the run calibrates it, `none` never truncates.
 Only trajectories that end within the rounds are counted, so the rounds' steps should be several times the
 longest trajectory (the default 200 rounds of 5 steps reach the 1000-step limit).
@@ -34,7 +35,8 @@ from world_model.rollouts import PolicyView, Rollouts, Simulator, synthesize
 from world_model.sequences import make_trajectories, trajectory_arrays
 from world_model.train import world_model_for
 
-COUNTS = ("finished", "finished_terminal", "finished_length", "truncated", "candidates", "accepted")
+COUNTS = ("finished", "finished_terminal", "finished_terminal_accepted", "finished_length", "truncated", "candidates",
+          "accepted")
 
 
 def real_endings(env, actor: ProjectActor, episodes: int) -> dict:
@@ -96,14 +98,16 @@ def main() -> None:
     print(f"\n{config.env}, actor {args.actor}; model rollouts: {p.rollouts} reset-start rollouts x "
           f"{p.rollout_length} steps per round, {args.rounds} rounds, no action noise\n")
     print("| trajectories | E_max | ended | by a fall | by truncation | by the time limit | mean length | "
-          "candidates accepted |\n|---|---|--:|--:|--:|--:|--:|--:|")
+          "candidates accepted | falls accepted |\n|---|---|--:|--:|--:|--:|--:|--:|--:|")
     for name, (label, c) in rows.items():
         ended = max(c["finished"], 1)
         limit = c["finished"] - c["finished_terminal"] - c["truncated"]
-        accepted = f"{c['accepted'] / c['candidates']:.1%}" if "candidates" in c else ""
+        model = "candidates" in c
+        accepted = f"{c['accepted'] / c['candidates']:.1%}" if model else ""
+        falls = f"{c['finished_terminal_accepted'] / max(c['finished_terminal'], 1):.1%}" if model else ""
         print(f"| {name} | {label} | {c['finished']} | {c['finished_terminal'] / ended:.1%} | "
               f"{c['truncated'] / ended:.1%} | {limit / ended:.1%} | {c['finished_length'] / ended:.1f} | "
-              f"{accepted} |")
+              f"{accepted} | {falls} |")
 
 
 if __name__ == "__main__":

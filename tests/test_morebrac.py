@@ -353,9 +353,14 @@ def test_reset_rollouts_reset_when_truncated_or_terminal(world):
                                                             .at[0].set(-50.0)))  # the height drops: unhealthy
     (fall, r), = reset_rounds(world, falling, OPEN, [4], num_rollouts=b)
     s = {k: int(v) for k, v in fall.stats.items() if np.ndim(v) == 0}
-    assert s["accepted"] == s["finished"] == s["finished_terminal"] == s["finished_length"] == 4 * b
+    assert (s["accepted"] == s["finished"] == s["finished_terminal"] == s["finished_terminal_accepted"]
+            == s["finished_length"] == 4 * b)
     assert (fall.transitions.dones == 1).all() and r.ended.all()
     assert (matching_first_rows(world, fall.transitions.observations) >= 0).all()  # each step starts from a reset
+    # A fall the manifold filter rejects still ends its trajectory, and is counted as not accepted.
+    (off, _), = reset_rounds(world, falling, Thresholds(-np.inf, np.inf, np.inf, np.inf, np.inf), [4], num_rollouts=b)
+    s = {k: int(v) for k, v in off.stats.items() if np.ndim(v) == 0}
+    assert s["finished_terminal"] == 4 * b and s["accepted"] == s["finished_terminal_accepted"] == 0
 
 
 def test_reset_rollouts_carry_window_and_gru_state_across_rounds(world):

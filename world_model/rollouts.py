@@ -271,6 +271,7 @@ def synthesize(sim: Simulator, traj: Trajectories, policy: PolicyView, policy_pa
                   **{f"pass_{k}": alive & v for k, v in ok.items()}}
         sums = {"penalty_sum": jnp.where(accepted, penalty, 0.0), "p_sum": jnp.where(accepted, c.get("p", 0.0), 0.0),
                 "finished": ends, "finished_terminal": ends & done & ~truncate,
+                "finished_terminal_accepted": ends & done & accepted,
                 "finished_length": jnp.where(ends, age, 0), "finished_return": jnp.where(ends, model_return, 0.0)}
         per_age = {k: (buckets * v[:, None]).sum(0) for k, v in record.items()}
         states, actions, pad = shift_window(r.states, r.actions, r.pad, next_state, next_action)
