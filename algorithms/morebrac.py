@@ -290,7 +290,6 @@ def make_morebrac(config: MoReBRACConfig, env: EnvSpec, thresholds: Thresholds, 
             # trajectories that ended in this epoch's rounds
             "synth/finished_trajectories": totals["finished"].astype(jnp.float32),
             "synth/terminal_share": totals["finished_terminal"] / finished,
-            # predicted falls that every filter passed into the buffer (0 where none fell)
             "synth/terminal_acceptance_rate": totals["finished_terminal_accepted"]
             / jnp.maximum(totals["finished_terminal"], 1),
             "synth/mean_trajectory_length": totals["finished_length"] / finished,

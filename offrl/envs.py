@@ -54,8 +54,7 @@ def normalized_score(spec: EnvSpec, episode_return):
     return 100.0 * (episode_return - spec.random_score) / (spec.expert_score - spec.random_score)
 
 
-# MuJoCo 4 warns about this attribute of Gymnasium's half_cheetah.xml each time the file is compiled (once per
-# environment: 30 lines for one evaluator); it does not change the model Gymnasium's v4 task has always used.
+# MuJoCo 4 deprecates this attribute of Gymnasium's half_cheetah.xml, and says so once per environment compiled.
 _KNOWN_MODEL_WARNINGS = ("compiler attribute 'settotalmass' is deprecated",)
 
 

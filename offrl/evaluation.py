@@ -37,8 +37,7 @@ class Evaluator:
         obs = obs.astype(np.float32)
         done = np.zeros(n, bool)
         total = np.zeros(n)
-        # The padded parameters once per evaluation, not once per step: each step's gathers were eager operations,
-        # most of an evaluation's time on a CPU.
+        # Padded once per evaluation: per-step gathers, run eagerly, took most of an evaluation's time on a CPU.
         params = jax.tree.map(lambda x: x[self._rows], policy_params)
         while not done.all():
             padded = self._act(params, obs.reshape(self.num_seeds, self.episodes, -1)[self._rows])

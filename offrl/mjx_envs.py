@@ -5,8 +5,7 @@ resets): here the XML is the installed gymnasium's, and frame skip, observation 
 clipped to +/-10 where Gymnasium clips), reward terms, health rules, reset noise (drawn by Gymnasium's own
 generator for a seed) and the 1000-step limit are Gymnasium's. MJX computes in float32 with its own solver, so a
 trajectory follows MuJoCo C closely over its first steps and then drifts apart as contacts amplify the rounding.
-The physics' matrix products are traced at full float32 precision: JAX's default lets a GPU round their inputs to
-TF32 (10-bit mantissas), which would make the device's physics coarser than the CPU's that the parity page checks.
+The physics runs at full float32 precision: by default a GPU would round its matrix products' inputs to TF32.
 """
 
 from __future__ import annotations
