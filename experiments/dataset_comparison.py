@@ -20,6 +20,8 @@ What runs, each as its own process (logs in <out>/logs/), as soon as what it nee
     morebrac          MoReBRAC at its defaults: trajectories from reset states, truncated at E_max
     morebrac_window   MoReBRAC with H-step branches from real windows (`--morebrac.rollout_start window`)
     morebrac_authors  MoReBRAC with the penalty of the authors' code (K_pen 0.01, onset l_p at p's 5 % quantile)
+    morebrac_open     MoReBRAC without truncation at E_max or the manifold filter (penalty, sensitivity and MC
+                      dropout kept), so that predicted falls reach the buffer (docs/results/cpu_rollout_endings)
     more              MORE
 
 Training runs share the GPU (XLA_PYTHON_CLIENT_PREALLOCATE=false); each gets `--time_limit_minutes` = what is
@@ -62,6 +64,7 @@ ARMS = {
     "morebrac": ("morebrac", []),
     "morebrac_window": ("morebrac", ["--morebrac.rollout_start", "window"]),
     "morebrac_authors": ("morebrac", ["--morebrac.K_pen", "0.01", "--morebrac.l_p", "q0.05"]),
+    "morebrac_open": ("morebrac", ["--morebrac.E_max", "1e9", "--morebrac.E_t", "1e9"]),
     "more": ("more", []),
 }
 _TOY_WM = ["--world_model.history", "3", "--world_model.lstm_layers", "2", "--world_model.lstm_hidden", "16",
@@ -466,17 +469,18 @@ def filter_rows(job: Job) -> list[str]:
         return [f"{job.run_dir.name}: no synthesis epoch logged", ""]
     keys = ["acceptance_rate", "manifold_pass_rate", "sensitivity_pass_rate", "mc_dropout_pass_rate",
             "truncation_rate", "mean_penalty_factor", "mean_trajectory_length", "mean_model_score",
-            "live_mean_age"]
+            "terminal_share", "terminal_acceptance_rate", "live_mean_age"]
+    per_ended = ("mean_trajectory_length", "mean_model_score", "terminal_share", "terminal_acceptance_rate")
     picks = sorted({0, len(epochs) // 4, len(epochs) // 2, 3 * len(epochs) // 4, len(epochs) - 1})
     mean = lambda r, k: float(np.mean(r[k])) if k in r else float("nan")
-    fmt = lambda k, x: f"{x:.1%}" if k.endswith("_rate") else f"{x:.3f}" if k == "mean_penalty_factor" else f"{x:.1f}"
+    fmt = lambda k, x: (f"{x:.1%}" if k.endswith(("_rate", "_share")) else f"{x:.3f}" if k == "mean_penalty_factor"
+                        else f"{x:.1f}")
     header = " | ".join(k.removesuffix("_rate") for k in keys)
     lines = [f"{job.run_dir.name}:", "", f"| after updates | {header} |", "|--:|" + "--:|" * len(keys)]
     for i in picks:
         r = epochs[i]
         none_ended = mean(r, "synth/finished_trajectories") == 0  # length and score are then 0, not measured
-        cells = ["-" if none_ended and k in ("mean_trajectory_length", "mean_model_score") else
-                 fmt(k, mean(r, "synth/" + k)) for k in keys]
+        cells = ["-" if none_ended and k in per_ended else fmt(k, mean(r, "synth/" + k)) for k in keys]
         lines.append(f"| {r['updates']:,} | " + " | ".join(cells) + " |")
     ages = sorted((k.removeprefix("synth/age").removesuffix("_candidates") for k in epochs[-1]
                    if k.startswith("synth/age") and k.endswith("_candidates")), key=lambda a: int(a.split("-")[0]))
