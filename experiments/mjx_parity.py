@@ -24,7 +24,7 @@ import numpy as np
 
 from offrl.cli import HelpFormatter
 from offrl.envs import env_spec, make_env
-from offrl.mjx_envs import initial_data, make_mjx_env, observe, reset_state, step
+from offrl.mjx_envs import episode_returns, initial_data, make_mjx_env, reset_state, step
 from offrl.policies import TanhGaussianPolicy, jax_policy, load_policy
 
 
@@ -42,19 +42,13 @@ def gymnasium_returns(spec, policy, episodes: int) -> np.ndarray:
 
 def mjx_returns(env, act, weights, episodes: int) -> np.ndarray:
     qpos, qvel = map(np.stack, zip(*[reset_state(env, j) for j in range(episodes)]))
+    steps = env.spec.max_episode_steps
 
     @jax.jit
     def run(weights, qpos, qvel, keys):
-        def episode(q, v, key):
-            def one_step(carry, key):
-                data, obs, done, total = carry
-                data, obs, reward, ended = step(env, data, act(weights, obs.astype(jnp.float32), key))
-                return (data, obs, done | ended, total + jnp.where(done, 0.0, reward)), None
-
-            data = initial_data(env, q, v)
-            carry = (data, observe(env, data), jnp.zeros((), bool), jnp.zeros(()))
-            return jax.lax.scan(one_step, carry, jax.random.split(key, env.spec.max_episode_steps))[0][3]
-        return jax.vmap(episode)(qpos, qvel, keys)
+        step_keys = jnp.swapaxes(jax.vmap(lambda k: jax.random.split(k, steps))(keys), 0, 1)  # episode j's, per step
+        act_all = jax.vmap(lambda obs, key: act(weights, obs.astype(jnp.float32), key))
+        return episode_returns(env, act_all, qpos, qvel, steps, step_keys)
 
     return np.asarray(run(weights, qpos, qvel, jax.random.split(jax.random.PRNGKey(0), episodes)), np.float64)
 

@@ -65,7 +65,7 @@ class MJXEvaluator(Evaluator):
 
     def __init__(self, spec: EnvSpec, act: Callable, normalizer: StateNormalizer, num_seeds: int,
                  episodes: int, eval_seed: int = 0, seed_loop: bool = False, max_steps: int | None = None):
-        from offrl.mjx_envs import initial_data, make_mjx_env, observe, reset_state, step
+        from offrl.mjx_envs import episode_returns, make_mjx_env, reset_state
 
         self.spec, self.num_seeds, self.episodes, self.eval_seed = spec, num_seeds, episodes, eval_seed
         env = make_mjx_env(spec)
@@ -73,15 +73,8 @@ class MJXEvaluator(Evaluator):
         mean, std = jnp.asarray(normalizer.mean), jnp.asarray(normalizer.std)
 
         def seed_returns(params):
-            start = jax.vmap(lambda q, v: initial_data(env, q, v))(qpos, qvel)
-
-            def one_step(carry, _):
-                data, obs, done, total = carry
-                data, obs, reward, ended = jax.vmap(lambda d, a: step(env, d, a))(data, act(params, (obs - mean) / std))
-                return (data, obs, done | ended, total + jnp.where(done, 0.0, reward)), None
-
-            carry = (start, jax.vmap(lambda d: observe(env, d))(start), jnp.zeros(episodes, bool), jnp.zeros(episodes))
-            return jax.lax.scan(one_step, carry, None, length=max_steps or spec.max_episode_steps)[0][3]
+            return episode_returns(env, lambda obs, _: act(params, (obs - mean) / std), qpos, qvel,
+                                   max_steps or spec.max_episode_steps)
 
         self._returns = jit_seeds(seed_returns, loop=seed_loop)
         self._rows = padded_rows(num_seeds)

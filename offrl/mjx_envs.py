@@ -122,3 +122,19 @@ def step(env: MJXEnv, data, action) -> tuple:
     reward = ((data.qpos[0] - x_before) / env.dt + env.task.healthy_reward
               - env.task.ctrl_cost * jnp.sum(jnp.square(action)))
     return data, observe(env, data), reward, terminated(env, data)
+
+
+def episode_returns(env: MJXEnv, act, qpos, qvel, steps: int, step_keys=None) -> jax.Array:
+    """Undiscounted returns [E] of E episodes started from (qpos, qvel) [E, ...]: `act(obs [E, obs_dim], key)` gives
+    the actions, one `lax.scan` over `steps` with finished episodes masked; `step_keys` [steps, ...] are the keys
+    each step's `act` receives (None for a deterministic one)."""
+    start = jax.vmap(lambda q, v: initial_data(env, q, v))(qpos, qvel)
+
+    def one_step(carry, key):
+        data, obs, done, total = carry
+        data, obs, reward, ended = jax.vmap(lambda d, a: step(env, d, a))(data, act(obs, key))
+        return (data, obs, done | ended, total + jnp.where(done, 0.0, reward)), None
+
+    episodes = len(qpos)
+    carry = (start, jax.vmap(lambda d: observe(env, d))(start), jnp.zeros(episodes, bool), jnp.zeros(episodes))
+    return jax.lax.scan(one_step, carry, step_keys, length=steps)[0][3]
