@@ -20,21 +20,11 @@ from algorithms import morebrac, rebrac
 from offrl.cli import HelpFormatter
 from offrl.datasets import StateNormalizer
 from offrl.networks import actor_layers
-from offrl.policies import ProjectActor, load_policy
+from offrl.policies import ProjectActor, load_policy, tanh_mlp
 from offrl.run_dir import load_config
 from world_model.rollouts import PolicyView, RolloutSettings, Simulator, synthesize
 from world_model.sequences import load_trajectories, make_trajectories
 from world_model.train import r2_per_step, sources, split_episodes, world_model_for
-
-
-def mlp_act(layers, obs):
-    """tanh(MLP(obs)) from [(kernel, bias), ...] with ReLU between layers: an exported actor."""
-    h = obs
-    for i, (kernel, bias) in enumerate(layers):
-        h = h @ kernel + bias
-        if i < len(layers) - 1:
-            h = jax.nn.relu(h)
-    return jnp.tanh(h)
 
 
 def main() -> None:
@@ -80,7 +70,7 @@ def main() -> None:
             params = ac.init(jax.random.PRNGKey(config.seed), env.obs_dim, env.action_dim).actor.params
             layers, mean, std = actor_layers(params), norm.mean, norm.std
         layers = [(jnp.asarray(kernel), jnp.asarray(bias)) for kernel, bias in layers]
-        policy = PolicyView(mlp_act, jnp.asarray(mean), jnp.asarray(std))
+        policy = PolicyView(tanh_mlp, jnp.asarray(mean), jnp.asarray(std))
         settings = RolloutSettings(args.rollouts, p.rollout_length, p.exploration_noise, thresholds, switches,
                                    start="window")
         rollout = jax.jit(lambda sim, traj, layers, key, policy=policy, settings=settings: synthesize(

@@ -45,7 +45,7 @@ def real_endings(env, actor: ProjectActor, episodes: int) -> dict:
         gym_env = make_env(env)
         obs, _ = gym_env.reset(seed=j)
         for t in range(1, env.max_episode_steps + 1):
-            obs, _, terminated, truncated, _ = gym_env.step(np.tanh(actor.pre_tanh(obs)).astype(np.float32))
+            obs, _, terminated, truncated, _ = gym_env.step(actor(obs, None))
             if terminated or truncated:
                 break
         falls += bool(terminated)

@@ -96,6 +96,19 @@ def load_policy(policy: str, obs_dim: int, action_dim: int):
     return loaded
 
 
+def tanh_mlp(layers, obs):
+    """An exported actor's forward pass in JAX: tanh(MLP(obs)) from [(kernel, bias), ...], ReLU between layers."""
+    import jax
+    import jax.numpy as jnp
+
+    h = obs
+    for i, (kernel, bias) in enumerate(layers):
+        h = h @ kernel + bias
+        if i < len(layers) - 1:
+            h = jax.nn.relu(h)
+    return jnp.tanh(h)
+
+
 def jax_policy(policy) -> tuple:
     """(act(weights, obs, key) -> action, weights): `policy` in JAX, SAC sampling unless it is deterministic."""
     import jax
@@ -115,10 +128,6 @@ def jax_policy(policy) -> tuple:
         return sac, {k: jnp.asarray(v, jnp.float32) for k, v in policy.w.items()}
 
     def actor(w, obs, key):
-        h = (obs - w["mean"]) / w["std"]
-        for i, (kernel, bias) in enumerate(w["layers"]):
-            h = h @ kernel + bias
-            h = jax.nn.relu(h) if i < len(w["layers"]) - 1 else h
-        return jnp.tanh(h)
+        return tanh_mlp(w["layers"], (obs - w["mean"]) / w["std"])
     return actor, jax.tree.map(lambda x: jnp.asarray(x, jnp.float32),
                                {"mean": policy.mean, "std": policy.std, "layers": policy.layers})
