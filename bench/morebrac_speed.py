@@ -47,14 +47,26 @@ from world_model.vetting import Thresholds
 COST_CANDIDATES = 1024  # candidates per compiled vetting step: the count per candidate does not depend on it
 
 
+def fresh_world_model(config: morebrac.MoReBRACConfig):
+    """(env, spec, world model) of the config's sizes with freshly initialised weights: costs and times do not
+    depend on the weights."""
+    env, cfg = env_spec(config.env), config.world_model
+    spec = WorldModelSpec(dynamics_spec(cfg, env.obs_dim, env.action_dim), cfg.vae_hidden)
+    return env, spec, initial_world_model(spec)
+
+
+def made_up_windows(env, spec: WorldModelSpec, count: int) -> tuple:
+    """`count` candidates' (states, actions, pad, hidden, key) as `candidate_statistics` reads them, made up."""
+    rng, n = np.random.default_rng(0), spec.dynamics.history
+    return (jnp.asarray(rng.standard_normal((count, n, env.obs_dim)), jnp.float32),
+            jnp.asarray(rng.uniform(-1, 1, (count, n, env.action_dim)), jnp.float32), jnp.zeros((count, n)),
+            zero_hidden(spec.dynamics, (count,)), jax.random.PRNGKey(0))
+
+
 def print_costs(config: morebrac.MoReBRACConfig, scopes: list[str]) -> None:
     """XLA's FLOPs per vetted candidate for each sensitivity scope, per ReBRAC update, and their ratio per epoch."""
-    env, p, cfg = env_spec(config.env), config.morebrac, config.world_model
-    spec = WorldModelSpec(dynamics_spec(cfg, env.obs_dim, env.action_dim), cfg.vae_hidden)
-    wm = initial_world_model(spec)
-    b, n = COST_CANDIDATES, spec.dynamics.history
-    window = (jnp.zeros((b, n, env.obs_dim)), jnp.zeros((b, n, env.action_dim)), jnp.zeros((b, n)),
-              zero_hidden(spec.dynamics, (b,)), jax.random.PRNGKey(0))
+    (env, spec, wm), p, b = fresh_world_model(config), config.morebrac, COST_CANDIDATES
+    window = made_up_windows(env, spec, b)
     ac = rebrac.ActorCritic.create(config.rebrac, env.action_dim)
     data = random_dataset(10 * config.rebrac.batch_size, env.obs_dim, env.action_dim)
     update = cost_per_seed_update(ac, 1, data)["flops"]
@@ -111,9 +123,8 @@ def print_round_costs(config: morebrac.MoReBRACConfig, spec: WorldModelSpec, wm)
 
 def print_round_memory(config: morebrac.MoReBRACConfig, batches: list[int]) -> None:
     """XLA's temporary memory of one seed's synthesis round for each perturbation batch."""
-    env, p, cfg = env_spec(config.env), config.morebrac, config.world_model
-    spec = WorldModelSpec(dynamics_spec(cfg, env.obs_dim, env.action_dim), cfg.vae_hidden)
-    sim = Simulator(spec, env, initial_world_model(spec))
+    (env, spec, wm), p = fresh_world_model(config), config.morebrac
+    sim = Simulator(spec, env, wm)
     traj, policy, params, thresholds = round_inputs(config, 2 * p.rollouts)
     print(f"| perturbation_batch | GiB per seed ({p.rollouts} {p.rollout_start} rollouts, {p.perturbations} "
           f"perturbations, scope {p.sensitivity_scope}) |\n|---|---|")
@@ -124,13 +135,16 @@ def print_round_memory(config: morebrac.MoReBRACConfig, batches: list[int]) -> N
         print(f"| {batch} | {lowered.compile().memory_analysis().temp_size_in_bytes / 2**30:.2f} |", flush=True)
 
 
-def median_seconds(fn, *args, repeats: int) -> float:
-    """The median wall-clock of `repeats` calls of a jitted `fn` after one that compiles."""
-    jax.block_until_ready(fn(*args))
+def median_seconds(fn, *args, repeats: int, carry: bool = False) -> float:
+    """The median wall-clock of `repeats` calls of a jitted `fn` after one that compiles; with `carry` each call's
+    output is the next one's first argument (a donated state updated in place, as in training)."""
+    out = jax.block_until_ready(fn(*args))
     times = []
     for _ in range(repeats):
+        if carry:
+            args = (out, *args[1:])
         tic = time.perf_counter()
-        jax.block_until_ready(fn(*args))
+        out = jax.block_until_ready(fn(*args))
         times.append(time.perf_counter() - tic)
     return float(np.median(times))
 
@@ -140,13 +154,9 @@ def print_breakdown(config: morebrac.MoReBRACConfig, repeats: int) -> None:
     prediction, of the whole round step and its buffer writes, and of a ReBRAC update (`updates_per_epoch` of them
     timed together), all with fresh weights (the time does not depend on them), then a round and the updates until
     the next summed from these parts."""
-    env, p, cfg = env_spec(config.env), config.morebrac, config.world_model
-    spec = WorldModelSpec(dynamics_spec(cfg, env.obs_dim, env.action_dim), cfg.vae_hidden)
-    wm, b, n = initial_world_model(spec), p.rollouts, spec.dynamics.history
-    rng = np.random.default_rng(0)
-    window = (jnp.asarray(rng.standard_normal((b, n, env.obs_dim)), jnp.float32),
-              jnp.asarray(rng.uniform(-1, 1, (b, n, env.action_dim)), jnp.float32), jnp.zeros((b, n)),
-              zero_hidden(spec.dynamics, (b,)), jax.random.PRNGKey(0))
+    (env, spec, wm), p = fresh_world_model(config), config.morebrac
+    b = p.rollouts
+    window = made_up_windows(env, spec, b)
     every = morebrac.vetting_switches(p)
     alone = dataclasses.replace(every, vae=False, sensitivity=False, mc_dropout=False, reward_penalty=False)
     variants = {"prediction (encoder, refinement, decoding)": alone,
@@ -174,12 +184,7 @@ def print_breakdown(config: morebrac.MoReBRACConfig, repeats: int) -> None:
     write = jax.jit(lambda buffers, rows: tuple(buffer.add(*rows) for buffer in buffers), donate_argnums=0)
     buffers = tuple(RingBuffer.empty(c, env.obs_dim, env.action_dim)
                     for c in (p.synthetic_capacity, p.salient_capacity))
-    times = []
-    for k in range(repeats + 1):  # the first call compiles
-        tic = time.perf_counter()
-        buffers = jax.block_until_ready(write(buffers, rows))
-        times.append(time.perf_counter() - tic)
-    writes = float(np.median(times[1:]))
+    writes = median_seconds(write, buffers, rows, repeats=repeats, carry=True)
 
     ac = rebrac.ActorCritic.create(config.rebrac, env.action_dim)
     agent = ac.init(jax.random.PRNGKey(0), env.obs_dim, env.action_dim)
