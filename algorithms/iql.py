@@ -59,7 +59,6 @@ class IQLParams:
 @dataclass
 class IQLConfig(TrainConfig):
     algorithm: ClassVar[str] = "iql"  # what its run folders hold (run.json)
-    # floats a sweep may vary: none may be in a shape or in Python control flow
     sweepable: ClassVar[tuple[str, ...]] = tuple(f"iql.{name}" for name in (
         "actor_lr", "critic_lr", "value_lr", "gamma", "tau", "iql_tau", "beta", "max_weight"))
     normalize_states: bool = True  # CORL's IQL normalises states

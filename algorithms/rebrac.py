@@ -59,7 +59,6 @@ class ReBRACParams:
             raise FieldError("fused_critic", "needs critic_layer_norm: the fused kernel includes the LayerNorm")
 
 
-# floats a sweep may vary: none may be in a shape or in Python control flow
 REBRAC_SWEEPABLE = tuple(f"rebrac.{name}" for name in ("actor_lr", "critic_lr", "gamma", "tau", "policy_noise",
                                                          "noise_clip", "actor_bc_coef", "critic_bc_coef"))
 

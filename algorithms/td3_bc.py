@@ -48,7 +48,6 @@ class TD3BCParams:
 @dataclass
 class TD3BCConfig(TrainConfig):
     algorithm: ClassVar[str] = "td3_bc"  # what its run folders hold (run.json)
-    # floats a sweep may vary: none may be in a shape or in Python control flow
     sweepable: ClassVar[tuple[str, ...]] = tuple(f"td3_bc.{name}" for name in (
         "actor_lr", "critic_lr", "gamma", "tau", "policy_noise", "noise_clip", "alpha"))
     normalize_states: bool = True  # CORL's TD3+BC normalises states

@@ -3,8 +3,9 @@
 A cell is one (algorithm, variant, dataset), all read from the run folders (run.json, config.yaml,
 final_scores.json, metrics.jsonl); run names are never parsed. Several runs may fill one cell: their seeds are
 pooled when they agree on every config field outside `POOL_IGNORES` and no seed appears twice. Otherwise the cell
-is refused, the error naming the runs: for different datasets, then update counts, then any other setting. A run
-the time limit stopped counts with the updates it reached, so it never shares a cell with a full-length run.
+is refused with an error that names the runs and what they differ in: the dataset, the update count or another
+setting, checked in that order. A run the time limit stopped counts with the updates it reached, so it never
+shares a cell with a full-length run.
 """
 
 from __future__ import annotations

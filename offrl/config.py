@@ -1,7 +1,7 @@
-"""A config dataclass (its dataclass-typed fields are its sections) from a YAML file (shared fields at the top, a
-section per algorithm; other programs' sections skipped, a misspelt one refused) and the command line (full names
-only, each field's comment as its help). Booleans are true/false, yes/no or 1/0, integers whole numbers, unknown keys
-errors, and every `validate()` runs at load. Scripts load through `offrl.run_dir.load_config` (adds `--resume`)."""
+"""A config dataclass (its dataclass-typed fields are its sections) from a YAML file, shared fields at the top and
+one section per algorithm (other programs' sections ignored, a misspelling of its own refused), and the command
+line (full names only; --help shows each field's comment). Booleans are true/false, yes/no or 1/0, integers whole
+numbers, unknown keys errors; every `validate()` runs at load. Scripts load via `offrl.run_dir.load_config`."""
 
 import argparse
 import copy

@@ -125,9 +125,8 @@ def step(env: MJXEnv, data, action) -> tuple:
 
 
 def episode_returns(env: MJXEnv, act, qpos, qvel, steps: int, step_keys=None) -> jax.Array:
-    """Undiscounted returns [E] of E episodes started from (qpos, qvel) [E, ...]: `act(obs [E, obs_dim], key)` gives
-    the actions, one `lax.scan` over `steps` with finished episodes masked; `step_keys` [steps, ...] are the keys
-    each step's `act` receives (None for a deterministic one)."""
+    """Returns [E] of episodes from (qpos, qvel) [E, ...] under `act(obs [E, obs_dim], step_keys[t])`, one scan over
+    `steps` with finished episodes masked (`step_keys` None for a deterministic `act`)."""
     start = jax.vmap(lambda q, v: initial_data(env, q, v))(qpos, qvel)
 
     def one_step(carry, key):
