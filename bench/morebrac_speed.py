@@ -5,6 +5,7 @@
     python bench/morebrac_speed.py --cost --env hopper [overrides]    # XLA's FLOP counts, no data, no timing
     python bench/morebrac_speed.py --memory 0 5 2 --env hopper        # a synthesis round's memory per seed
     python bench/morebrac_speed.py --breakdown --env hopper           # a round step's parts against an update
+    python bench/morebrac_speed.py --precision --config ... --dataset_path ...   # vetting at default vs highest
 
 The world model is the config's `world_model` (trained first if not cached). Both algorithms run `--epochs` timed
 jitted epochs after a compiling warm-up with the same seeds, updates and batch size, evaluation excluded;
@@ -39,10 +40,11 @@ from offrl.seeds import seed_keys
 from offrl.training import load_training_data
 from world_model.dynamics import zero_hidden
 from world_model.model import WorldModelSpec, initial_world_model
-from world_model.rollouts import PolicyView, Rollouts, Simulator, candidate_statistics, synthesize
+from world_model.rollouts import (PolicyView, Rollouts, Simulator, calibration_statistics, candidate_statistics,
+                                  synthesize)
 from world_model.sequences import make_trajectories, trajectory_arrays
 from world_model.train import dynamics_spec, world_model_for
-from world_model.vetting import Thresholds
+from world_model.vetting import Thresholds, calibrate
 
 COST_CANDIDATES = 1024  # candidates per compiled vetting step: the count per candidate does not depend on it
 
@@ -210,6 +212,60 @@ def print_breakdown(config: morebrac.MoReBRACConfig, repeats: int) -> None:
           f"takes about {1 + synthesis / updating:.2f}x a ReBRAC epoch (the hybrid batches' sampling not counted)")
 
 
+PRECISIONS = ("default", "highest")  # jax.default_matmul_precision's names; "default" lets the platform choose
+
+
+def at_precision(precision: str, fn, *args):
+    """`fn(*args)` jitted and run at the matmul precision given ("default": the platform's own)."""
+    jitted = jax.jit(fn)  # a fresh jit per precision: the context is read when tracing
+    if precision == "default":
+        return jax.device_get(jitted(*args))
+    with jax.default_matmul_precision(precision):
+        return jax.device_get(jitted(*args))
+
+
+def print_precision(config: morebrac.MoReBRACConfig, repeats: int) -> None:
+    """The vetting statistics of the same real windows at the default matmul precision and at `highest`: how far
+    they move, the thresholds each calibrates, how many windows change verdict, and what `highest` costs."""
+    loaded = load_arrays(config.dataset, config.dataset_path, config.env)
+    wm, spec, _report, _ = world_model_for(config, config.world_model, loaded=loaded)
+    traj = make_trajectories(trajectory_arrays(loaded[0]), np.asarray(wm.state_mean), np.asarray(wm.state_std))
+    p = config.morebrac
+    switches = morebrac.vetting_switches(p, every_check=True)
+    count = p.calibration_windows
+    stats = {precision: at_precision(precision, lambda wm, traj, k: calibration_statistics(
+        spec, wm, traj, k, switches, count), wm, traj, jax.random.PRNGKey(config.seed)) for precision in PRECISIONS}
+    device = jax.devices()[0]
+    print(f"device: {device.platform} {device.device_kind}; {count} real windows of {config.dataset_path}; "
+          f"{p.perturbations} perturbations of sigma {p.perturbation_sigma}, scope {p.sensitivity_scope}\n")
+    print("| statistic | threshold | at default | at highest | median relative change | largest | verdicts that "
+          "flip (at highest's threshold) | verdicts that flip (each at its own) |\n|---|---|--:|--:|--:|--:|--:|--:|")
+    for stat, names in (("p", ("E_t", "E_max", "l_p")), ("sensitivity", ("S_t",)), ("mc_std", ("D_t",))):
+        default, highest = (np.asarray(stats[k][stat], np.float64) for k in PRECISIONS)
+        change = np.abs(default - highest) / np.maximum(np.abs(highest), np.finfo(np.float32).tiny)
+        for name in names:
+            spec_value = getattr(p, name)
+            t_default, t_highest = (float(calibrate(spec_value, stats[k][stat])) for k in PRECISIONS)
+            fixed = np.mean((default <= t_highest) != (highest <= t_highest))
+            own = np.mean((default <= t_default) != (highest <= t_highest))
+            print(f"| {stat} | {name} = {spec_value} | {t_default:.5g} | {t_highest:.5g} | {np.median(change):.2e} | "
+                  f"{change.max():.2e} | {fixed:.3%} | {own:.3%} |")
+
+    env = env_spec(config.env)
+    window = made_up_windows(env, spec, p.rollouts)
+    vet = lambda wm, *w: candidate_statistics(spec, wm, *w, switches)
+    seconds = {}
+    for precision in PRECISIONS:
+        jitted = jax.jit(vet)
+        if precision == "default":
+            seconds[precision] = median_seconds(jitted, wm, *window, repeats=repeats)
+        else:
+            with jax.default_matmul_precision(precision):
+                seconds[precision] = median_seconds(jitted, wm, *window, repeats=repeats)
+    print(f"\none round step's checks of {p.rollouts} candidates: {1e3 * seconds['default']:.1f} ms at default, "
+          f"{1e3 * seconds['highest']:.1f} ms at highest ({seconds['highest'] / seconds['default']:.2f}x)")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0], formatter_class=HelpFormatter)
     parser.add_argument("--epochs", type=int, default=5)
@@ -221,6 +277,8 @@ def main() -> None:
     parser.add_argument("--breakdown", action="store_true",
                         help="time a round step's parts and a ReBRAC update, one seed, fresh weights, no data")
     parser.add_argument("--repeats", type=int, default=5, help="timed calls per part in --breakdown")
+    parser.add_argument("--precision", action="store_true",
+                        help="the vetting statistics of real windows at the default matmul precision and at highest")
     parser.add_argument("--memory", type=int, nargs="+", metavar="BATCH",
                         help="print a synthesis round's temporary memory per seed at these perturbation batches "
                              "instead of timing (0: all perturbations at once)")
@@ -232,6 +290,8 @@ def main() -> None:
         return print_round_memory(config, args.memory)
     if args.breakdown:
         return print_breakdown(config, args.repeats)
+    if args.precision:
+        return print_precision(config, args.repeats)
     loaded = load_arrays(config.dataset, config.dataset_path, config.env)
     wm, wm_spec, _report, _ = world_model_for(config, config.world_model, loaded=loaded)
     dataset, normalizer, offline = load_training_data(config, loaded)
