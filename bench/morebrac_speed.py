@@ -40,8 +40,14 @@ from offrl.seeds import seed_keys
 from offrl.training import load_training_data
 from world_model.dynamics import zero_hidden
 from world_model.model import WorldModelSpec, initial_world_model
-from world_model.rollouts import (PolicyView, Rollouts, Simulator, calibration_statistics, candidate_statistics,
-                                  synthesize)
+from world_model.rollouts import (
+    PolicyView,
+    Rollouts,
+    Simulator,
+    calibration_statistics,
+    candidate_statistics,
+    synthesize,
+)
 from world_model.sequences import make_trajectories, trajectory_arrays
 from world_model.train import dynamics_spec, world_model_for
 from world_model.vetting import Thresholds, calibrate
