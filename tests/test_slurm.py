@@ -1,6 +1,7 @@
 """The job layer on a real one-node SLURM cluster (Debian's slurm-wlm and munge, started by .ci/slurm_cluster.sh):
-`plan --run --executor slurm` runs a tiny plan through submitit, one job is requeued mid-run with
-`scontrol requeue`, and the requeued job resumes to the same final_scores.json as an uninterrupted local run."""
+`plan --run --executor slurm` runs a tiny plan through submitit, its job is requeued mid-run by `scontrol requeue`
+and by submitit's time-limit signal (SIGUSR2), and the requeued job resumes to the same final_scores.json as an
+uninterrupted local run."""
 
 import json
 import os
@@ -52,21 +53,23 @@ def squeue_state(job_id: str, env: dict) -> str:
 
 
 def release_when_requeued(job_id: str, env: dict, deadline: float) -> None:
-    """SLURM holds a requeued job for two minutes before it may start again, so that the node is cleaned up first;
-    the test releases it as soon as the node is idle (started earlier, its launch fails)."""
+    """SLURM holds a requeued job for two minutes before it may start again; the test releases it as soon as the
+    node is idle and a second has passed. slurmd revokes the job's credential when the job is requeued, with
+    timestamps of one second: a copy of the job started in the same second gets a credential that counts as
+    revoked, and SLURM kills it at launch ("Job credential revoked"), ending the job."""
     while squeue_state(job_id, env) != "PENDING" or subprocess.run(
             ["sinfo", "-h", "-o", "%T"], env=env, capture_output=True, text=True, timeout=30,
             check=False).stdout.strip() != "idle":
         assert time.monotonic() < deadline, f"job {job_id} was not requeued, or its node did not become idle"
         time.sleep(0.2)
+    time.sleep(2.0)
     subprocess.run(["scontrol", "update", f"JobId={job_id}", "StartTime=now"], env=env, timeout=30, check=True)
 
 
 def test_a_requeued_slurm_job_resumes_to_the_result_of_an_uninterrupted_run(slurm_env, tmp_path, hopper_random_file):
-    """Interrupted by `scontrol requeue` (as a preemption: SIGTERM to the job), the run checkpoints, the job is
-    requeued and the run resumes. Submitit's own signal before a time limit (SIGUSR2, the job requeueing itself) is
-    not exercised here: a run that checkpoints and exits at once can end its job as FAILED before the requeue
-    lands, a race not yet handled (docs/usage.md, "On a SLURM cluster")."""
+    """Interrupted twice: by `scontrol requeue` (as a preemption: SIGTERM to the job, which waits for SLURM's kill
+    and requeue), then by submitit's signal before a time limit (SIGUSR2: the job waits for its run to checkpoint,
+    and requeues itself); each time the run checkpoints at the end of its epoch and the requeued job resumes it."""
     config = tmp_path / "tiny.yaml"
     config.write_text(f"dataset_path: {hopper_random_file}\nenv: hopper\n")
     name = "rebrac-hopper_random"
@@ -82,7 +85,7 @@ def test_a_requeued_slurm_job_resumes_to_the_result_of_an_uninterrupted_run(slur
     log = tmp_path / "slurm" / f"{name}.log"
     try:
         deadline = time.monotonic() + 240  # about 60 s here; the margin is for a machine busy with other tests
-        for start, interrupt in ((1, ["scontrol", "requeue"]),):
+        for start, interrupt in ((1, ["scontrol", "requeue"]), (2, ["scancel", "--signal", "USR2"])):
             wait_for(lambda start=start: log.exists() and f", start {start}: " in log.read_text(), on_slurm, deadline)
             before = len(evaluations(run))
             # mid-run: this start of the job has evaluated (and checkpointed), the run has not ended
@@ -98,9 +101,9 @@ def test_a_requeued_slurm_job_resumes_to_the_result_of_an_uninterrupted_run(slur
             on_slurm.kill()
     text = log.read_text()
     assert f"SLURM job {job_id} on" in text
-    assert ", start 2: $ python algorithms/rebrac.py --resume" in text
-    # the signal reached the training process, which checkpointed at the end of its epoch
-    assert "stopped: SIGTERM: checkpoint of epoch" in text
+    assert ", start 2: $ python algorithms/rebrac.py --resume" in text and ", start 3: $ python" in text
+    # both signals reached the training process, which checkpointed at the end of its epoch each time
+    assert "stopped: SIGTERM: checkpoint of epoch" in text and "stopped: SIGUSR2: checkpoint of epoch" in text
     resumed = json.loads((run / "final_scores.json").read_text())
     uninterrupted = json.loads((tmp_path / "local" / name / "final_scores.json").read_text())
     assert resumed["updates"] == 320 and resumed == uninterrupted
