@@ -33,6 +33,7 @@ import os
 import secrets
 import socket
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Self
 
@@ -278,32 +279,39 @@ def in_use(folder: Path, owner: str) -> RunDirError:
 
 
 class RunLock:
-    """The exclusive lock of a run folder (`LOCK_FILE`): an flock, which the system drops when its process ends,
-    and the owner's pid, host and start time for the messages. A lock file nobody holds is a stale one."""
+    """The exclusive lock of a run folder (`LOCK_FILE`) or of another file: an flock, which the system drops when
+    its process ends, and the owner's pid, host and start time for the messages. A lock file nobody holds is a
+    stale one."""
 
     def __init__(self, path: Path, fd: int):
         self.path, self.fd = path, fd
 
     @classmethod
-    def acquire(cls, folder: Path) -> RunLock:
+    def acquire(cls, folder: Path, name: str = LOCK_FILE,
+                wait: Callable[[str], None] | None = None) -> RunLock:
+        """The lock `folder/name`. Held by a live process: a RunDirError, or with `wait`, `wait(owner)` is called
+        once and this blocks until the owner lets go."""
         folder = Path(folder)
         folder.mkdir(parents=True, exist_ok=True)
-        path = folder / LOCK_FILE
+        path = folder / name
         while True:
             fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
             try:
                 fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
             except OSError as error:
                 if error.errno in (errno.ENOLCK, errno.EOPNOTSUPP, errno.ENOSYS):  # a filesystem without locks
-                    warn(f"{folder}: the filesystem takes no locks, so nothing keeps a second process out of this "
-                         f"run folder; start one run per folder", kind="note")
+                    warn(f"{path}: the filesystem takes no locks, so nothing keeps a second process out of what it "
+                         f"guards; start one run per folder", kind="note")
                     return cls(path, fd)
                 if not isinstance(error, BlockingIOError):
                     os.close(fd)
                     raise
                 owner = os.pread(fd, 4096, 0).decode(errors="replace")
-                os.close(fd)
-                raise in_use(folder, owner) from None
+                if wait is None:
+                    os.close(fd)
+                    raise in_use(folder, owner) from None
+                wait(_holder(owner))
+                fcntl.flock(fd, fcntl.LOCK_EX)
             try:
                 if os.stat(path).st_ino == os.fstat(fd).st_ino:
                     break  # else its owner released (deleted) it between our open and our lock: open it again

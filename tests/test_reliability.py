@@ -253,7 +253,7 @@ def test_stage_1_keeps_its_model_when_the_cache_entry_cannot_be_written(tmp_path
     trained = model(seed=3)
 
     def fit_then_lose_the_folder(*args, **kwargs):
-        cache_dir.rmdir()
+        shutil.rmtree(cache_dir)  # with the training lock in it
         cache_dir.write_text("")
         return trained, SPEC, dict(REPORT)
 

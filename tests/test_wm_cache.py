@@ -2,6 +2,7 @@
 manifest last, a cache folder that cannot be written refused before training, damage named in one line."""
 
 import json
+import threading
 
 import flax.serialization
 import jax
@@ -154,3 +155,37 @@ def test_an_unwritable_cache_is_refused_before_stage_1_trains(tmp_path, hopper_r
     assert exit_.value.code == 1 and len(err.splitlines()) == 1
     assert err.startswith(f"error: world-model cache folder {blocker / 'sub'}/hopper-") and "(Not a directory)" in err
     assert err.rstrip().endswith("pass a writable --world_model.cache_dir")
+
+
+def test_one_process_trains_an_entry_while_another_waits_then_reads_it(tmp_path, hopper_random_file, monkeypatch):
+    """Two stage 1s of the same entry at once (two jobs of a plan, or two plans): one trains, the other waits for
+    its lock, then reads the entry it saved. Without the lock both would train, and each fit here would wait for
+    the other's waiting in vain."""
+    cfg = WorldModelConfig(dataset_paths=[hopper_random_file], cache_dir=str(tmp_path))
+    config = TrainConfig(dataset_path=hopper_random_file, env="hopper")
+    waiting, fits, logs, results = threading.Event(), [], [], {}
+
+    def fit_once_the_other_waits(*args, **kwargs):
+        fits.append(threading.current_thread().name)
+        assert waiting.wait(timeout=30), "the second stage 1 did not wait for the first"
+        return model(seed=3), SPEC, dict(REPORT)
+
+    def log(line):
+        logs.append(line)
+        if line.startswith("waiting for pid "):
+            waiting.set()
+
+    monkeypatch.setattr(wm_train, "fit", fit_once_the_other_waits)
+    threads = [threading.Thread(target=lambda i=i: results.update({i: wm_train.world_model_for(config, cfg, log)}),
+                                name=f"stage1-{i}") for i in range(2)]
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join(timeout=60)
+    assert len(fits) == 1 and sorted(results) == [0, 1]
+    folder = results[0][3]
+    assert results[1][3] == folder and (folder / cache.MANIFEST).exists()
+    assert sum(line.startswith("waiting for pid ") and str(folder) in line for line in logs) == 1
+    assert sum("trained meanwhile by the process waited for" in line for line in logs) == 1
+    jax.tree.map(np.testing.assert_array_equal, results[0][0], results[1][0])
+    assert not (tmp_path / cache.training_lock_name(folder)).exists()  # released and removed

@@ -4,6 +4,8 @@ The fingerprint covers the settings, environment, data content and FORMAT, not d
 The manifest (sha256 of model.msgpack, spec.json, report.json, and of its own list of them) is written last, so a
 folder with one holds a whole entry; a damaged entry is a CacheError naming the file, never silently retrained. A
 trained model whose entry cannot be written is saved to a temporary cache folder that the error names (`save_or_keep`).
+While a process trains an entry it holds `<entry>.lock` beside it; another process that needs the entry waits for
+it, then reads the entry (`world_model.train.world_model_for`).
 """
 
 from __future__ import annotations
@@ -59,6 +61,11 @@ def lookup(wm, digest: str, env: str) -> tuple[Path, tuple[WorldModel, WorldMode
     if not (folder / MANIFEST).exists():
         return folder, None
     return folder, load(folder, resolve_schedule(wm.lstm_schedule))
+
+
+def training_lock_name(folder: Path) -> str:
+    """The lock file, beside an entry, of the one process that trains it."""
+    return f"{folder.name}.lock"
 
 
 def check_writable(folder: Path) -> None:

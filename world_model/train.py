@@ -18,9 +18,9 @@ from offrl.cli import run_main
 from offrl.config import FieldError
 from offrl.datasets import DatasetError
 from offrl.envs import EnvSpec, parse_dataset_name
-from offrl.run_dir import load_config
+from offrl.run_dir import RunLock, load_config
 from offrl.train_config import TrainConfig, at_least, in_range, positive_finite
-from world_model.cache import check_writable, data_digest, lookup, save_or_keep
+from world_model.cache import check_writable, data_digest, lookup, save_or_keep, training_lock_name
 from world_model.dynamics import DeltaStats, DynamicsSpec, decode, init_dynamics, shift_window, zero_hidden
 from world_model.lstm import check_schedule, resolve_schedule
 from world_model.model import WorldModel, WorldModelSpec
@@ -294,12 +294,22 @@ def world_model_for(config: TrainConfig, wm_cfg: WorldModelConfig, log=print, lo
         log(f"reusing the world model in {folder}")
         return (*cached, folder)
     check_writable(folder)
-    with stopping.during("training the world model (stage 1): no cache entry was written, and the next run "
-                         "trains it again"):
-        wm, spec, report = fit(wm_cfg, arrays, spec_env, log)
-    report["datasets"] = files
-    report["data_sha256"] = digest
-    save_or_keep(folder, wm, spec, report)
+    # One process trains an entry; another that needs it waits, then reads what the first one saved.
+    lock = RunLock.acquire(folder.parent, training_lock_name(folder), wait=lambda owner: log(
+        f"waiting for {owner}, which trains this world model ({folder})"))
+    try:
+        folder, cached = lookup(wm_cfg, digest, spec_env.name)
+        if cached is not None:
+            log(f"reusing the world model in {folder}, trained meanwhile by the process waited for")
+            return (*cached, folder)
+        with stopping.during("training the world model (stage 1): no cache entry was written, and the next run "
+                             "trains it again"):
+            wm, spec, report = fit(wm_cfg, arrays, spec_env, log)
+        report["datasets"] = files
+        report["data_sha256"] = digest
+        save_or_keep(folder, wm, spec, report)
+    finally:
+        lock.release()
     log(f"world model saved to {folder}")
     return wm, spec, report, folder
 
