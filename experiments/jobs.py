@@ -76,8 +76,9 @@ class LocalExecutor:
     name = "local"
     poll_interval_s = 0.2
 
-    def __init__(self, to_terminal: bool = False):
-        self.to_terminal = to_terminal
+    def __init__(self, to_terminal: bool = False, stop_wait_s: float = 30.0):
+        # a stopped training process checkpoints at the end of its epoch: how long it gets before SIGKILL
+        self.to_terminal, self.stop_wait_s = to_terminal, stop_wait_s
 
     def start(self, job: Job):
         argv = job.command()
@@ -106,7 +107,7 @@ class LocalExecutor:
                     os.killpg(process.pid, signal.SIGTERM)
         for process in processes:
             try:
-                process.wait(timeout=30)
+                process.wait(timeout=self.stop_wait_s)
             except subprocess.TimeoutExpired:
                 with contextlib.suppress(ProcessLookupError):
                     os.killpg(process.pid, signal.SIGKILL)

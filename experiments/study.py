@@ -6,12 +6,15 @@
     python -m experiments.study --report OUT     # rewrite OUT/report.md and report.json from the runs on disk
 
 DATA holds `<env>_random.hdf5`, `<env>_medium.hdf5` and `<env>_expert.hdf5` (made with `offrl.collect`): the arms
-train on `<env>_<dataset>.hdf5` and MoReBRAC's world model on all three, the paper's mix. The jobs run one after
-another (the world model first, then ReBRAC, then the groups in the order given, which is GROUPS' order unless
-`--groups` names others): a group is one training program, and a group with `sweep` entries trains its settings as
-sweep members of that one program (docs/sweeps.md). Running the same command again skips finished groups and
+train on `<env>_<dataset>.hdf5` and MoReBRAC's world model on all three, the paper's mix. The jobs run through the
+job layer (experiments/jobs.py: local processes, or SLURM jobs with `--executor slurm`), one after another unless
+`--jobs` says more (the world model first, then ReBRAC, then the groups in the order given, which is GROUPS' order
+unless `--groups` names others; a model-based group waits for the world model): a group is one training
+program, and a group with `sweep` entries trains its settings as sweep members of that one program
+(docs/sweeps.md). Running the same command again skips finished groups and
 resumes started ones from their last checkpoint; `--detach` starts it in its own session at nice 10 (its log in
-OUT/logs/study.log), so it survives the shell that started it. SIGTERM stops the running job; run again to go on.
+OUT/logs/study.log), so it survives the shell that started it. SIGTERM stops the running jobs (each
+checkpoints at the end of its epoch); run again to go on.
 Words after `--` go to every training command (the study's own options, `--detach` among them, come before it).
 On a CPU the seed loop (`--seed_loop auto`) keeps every arm's warm-up bit-equal to ReBRAC's, and vmapped members
 were no faster there (bench/study_speed.py, docs/results/cpu_study_hopper_random).
@@ -24,11 +27,11 @@ OUT/jobs.jsonl records each job's wall time, which is what a cell (a setting x i
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import os
 import platform
 import shutil
-import signal
 import subprocess
 import sys
 import time
@@ -38,6 +41,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from experiments import jobs
 from offrl.cli import HelpFormatter
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -55,6 +59,7 @@ class Group(NamedTuple):
 
 
 BASELINE = "rebrac"
+STOP_WAIT_S = 300
 # The axis scan around the defaults, one axis at a time, in the order of what each can teach: the defaults
 # first (every axis is read against them), the penalty (the paper and the authors' code disagree on K and l_p), then
 # truncation and the falls, which the defaults keep out of the buffer (docs/results/cpu_rollout_endings), then the
@@ -81,6 +86,18 @@ GROUPS = {
     "rollouts_double": Group("morebrac", ("--morebrac.rollouts", "4000"), teaches="double the rollouts per round"),
 }
 SCAN = tuple(GROUPS)
+# The six ablation switches against the full method (`default`), as the paper's ablation table: not in the scan.
+ABLATIONS = {
+    "no_vae": Group("morebrac", ("--morebrac.use_vae", "false"), teaches="without the VAE (no E_t, E_max, penalty)"),
+    "no_mc_dropout": Group("morebrac", ("--morebrac.use_mc_dropout", "false"), teaches="without the D_t check"),
+    "no_sensitivity": Group("morebrac", ("--morebrac.use_sensitivity", "false"), teaches="without the S_t check"),
+    "no_reward_penalty": Group("morebrac", ("--morebrac.use_reward_penalty", "false"),
+                               teaches="without the reward penalty"),
+    "no_prb": Group("morebrac", ("--morebrac.use_prb", "false"), teaches="without the salient buffer"),
+    "no_hybrid_sampling": Group("morebrac", ("--morebrac.hybrid_sampling", "false"),
+                                teaches="without hybrid batches"),
+}
+GROUPS.update(ABLATIONS)
 
 
 def preset_args(name: str) -> dict:
@@ -110,6 +127,8 @@ def parse_args(argv=None):
     parser.add_argument("--wm_time_limit_minutes", type=float, default=4.0,
                         help="guard on stage 1's dynamics (4: as dataset_comparison)")
     parser.add_argument("--detach", action="store_true", help="run in the background (own session, nice 10)")
+    parser.add_argument("--jobs", type=int, help="jobs at once (default: 1 locally, the SLURM array parallelism)")
+    jobs.add_executor_arguments(parser, "OUT/logs/<job>.log and <job>.submitit/")
     parser.add_argument("extra", nargs="*", help="after --: overrides for every training command")
     args = parser.parse_args(argv)
     if not (args.status or args.report):
@@ -133,6 +152,7 @@ class Job(NamedTuple):
     name: str
     command: list[str]
     run_dir: Path | None  # training jobs: skipped when finished, resumed from their checkpoint when started
+    needs: tuple[str, ...] = ()  # jobs that must have ended well first
 
 
 def plan(args) -> list[Job]:
@@ -158,7 +178,7 @@ def plan(args) -> list[Job]:
                    *[word for entry in group.sweep for word in ("--sweep", entry)], *args.extra]
         if group.algorithm != "rebrac":
             command += wm
-        jobs.append(Job(name, command, out / "runs" / name))
+        jobs.append(Job(name, command, out / "runs" / name, () if group.algorithm == "rebrac" else ("stage1",)))
     return jobs
 
 
@@ -185,59 +205,76 @@ def command_now(job: Job) -> list[str] | None:
 
 
 class Study:
+    """The study's jobs through the job layer (experiments/jobs.py: local processes or SLURM jobs), one at a time
+    unless `--jobs` says more, each job's end a row of OUT/jobs.jsonl and a fresh report."""
+
     def __init__(self, args):
         self.args, self.out = args, args.out.resolve()
         for sub in ("logs", "runs"):
             (self.out / sub).mkdir(parents=True, exist_ok=True)
         self.jobs = plan(args)
-        self.child: subprocess.Popen | None = None
-        self.stopping = False
+        self.recorded: set[str] = set()
+        self.states: dict[str, jobs.JobState] = {}  # the job layer's, as of its last tick
 
     def note(self, text: str) -> None:
         with open(self.out / "logs" / "study.log", "a") as f:
             f.write(f"{datetime.now(timezone.utc):%Y-%m-%d %H:%M:%S} {text}\n")
 
-    def stop(self, *_):
-        """SIGTERM: stop the running job; run() returns once it has ended (a wait here would deadlock with run's)."""
-        self.stopping = True
-        if self.child is not None and self.child.poll() is None:
-            os.killpg(self.child.pid, signal.SIGTERM)
+    def layer_jobs(self, gpu_shared: bool) -> list[jobs.Job]:
+        env = {"XLA_PYTHON_CLIENT_PREALLOCATE": "false"} if gpu_shared else {}  # several programs on one GPU
+        return [jobs.Job(job.name, functools.partial(command_now, job), self.out / "logs" / f"{job.name}.log",
+                         needs=job.needs, env=env, log_command=True) for job in self.jobs]
+
+    def record(self, state: jobs.JobState, now: float) -> None:
+        """A row of jobs.jsonl for a job that ran (a stopped job's part too: the cost sums its rows)."""
+        job = next(j for j in self.jobs if j.name == state.job.name)
+        code = state.returncode if state.returncode is not None else getattr(state.handle, "returncode", None)
+        row = {"job": job.name, "exit": code, "seconds": round((state.ended or now) - state.started, 1),
+               "resumed": resumed(state.job.log), "members": members(job, self.args),
+               "ended": f"{datetime.now(timezone.utc):%Y-%m-%d %H:%M:%S}"}
+        with open(self.out / "jobs.jsonl", "a") as f:
+            f.write(json.dumps(row) + "\n")
+        self.recorded.add(job.name)
+
+    def on_tick(self, states: dict[str, jobs.JobState]) -> None:
+        self.states = states
+        ended = [s for s in states.values() if s.state in ("done", "failed") and s.started and s.handle is not None
+                 and s.job.name not in self.recorded]
+        for state in ended:
+            self.record(state, time.monotonic())
+        if ended:
+            write_report(self.out)
 
     def run(self) -> int:
-        signal.signal(signal.SIGTERM, self.stop)
-        env = {**os.environ, "PYTHONUNBUFFERED": "1",
-               "PYTHONPATH": os.pathsep.join(p for p in (str(ROOT), os.environ.get("PYTHONPATH", "")) if p)}
-        failed = []
-        for job in self.jobs:
-            command = command_now(job)
-            if command is None or self.stopping:
-                continue
-            self.note(f"{job.name}: {'resumed' if '--resume' in command else 'started'}")
-            tic = time.monotonic()
-            with open(self.out / "logs" / f"{job.name}.log", "ab") as log:
-                log.write(f"$ {' '.join(command)}\n".encode())
-                log.flush()
-                self.child = subprocess.Popen(command, stdout=log, stderr=subprocess.STDOUT, cwd=ROOT, env=env,
-                                              process_group=0)  # its own group: stop() signals its children too
-                code = self.child.wait()
-            seconds = time.monotonic() - tic
-            self.note(f"{job.name}: exit {code} after {seconds:.0f} s")
-            with open(self.out / "jobs.jsonl", "a") as f:  # a stopped job's part too: the cost sums its rows
-                f.write(json.dumps({"job": job.name, "exit": code, "seconds": round(seconds, 1),
-                                    "resumed": "--resume" in command, "members": members(job, self.args),
-                                    "ended": f"{datetime.now(timezone.utc):%Y-%m-%d %H:%M:%S}"}) + "\n")
-            if self.stopping:
-                self.note("stopped (SIGTERM); run the same command again to resume")
-                write_report(self.out)
-                return 1
-            if code != 0:
-                failed.append(job.name)
-                if job.name == "stage1" or job.name == BASELINE:
-                    break  # nothing else can be paired or trained
+        a = self.args
+        # stopped, a job gets the minutes that a CPU epoch of a small-preset arm can take to end with its checkpoint
+        executor = jobs.SlurmExecutor(jobs.slurm_settings(a)) if a.executor == "slurm" else \
+            jobs.LocalExecutor(stop_wait_s=STOP_WAIT_S)
+        parallel = a.jobs or (executor.settings.array_parallelism if a.executor == "slurm" else 1)
+        layer = self.layer_jobs(gpu_shared=a.executor == "local" and parallel > 1)
+        try:
+            with jobs.sigterm_as_exit():
+                states = jobs.run_jobs(layer, executor, parallel, say=self.note, summary_every_s=1800,
+                                       on_tick=self.on_tick)
+        except (KeyboardInterrupt, SystemExit):  # the running jobs were stopped; their checkpoints stand
+            now = time.monotonic()
+            for state in self.states.values():
+                if state.state == "running":
+                    self.record(state, now)
+            self.note("stopped; run the same command again to resume")
             write_report(self.out)
+            return 1
+        self.on_tick(states)
         write_report(self.out)
+        failed = [name for name, s in states.items() if s.state == "failed"]
         self.note("finished" + (f"; failed: {', '.join(failed)}" if failed else ""))
         return 1 if failed else 0
+
+
+def resumed(log: Path) -> bool:
+    """Whether the last start of a job (its last `$ command` line in the log) resumed a run."""
+    lines = [line for line in log.read_text(errors="replace").splitlines() if "$ " in line] if log.exists() else []
+    return bool(lines) and "--resume" in lines[-1]
 
 
 def members(job: Job, args) -> int:

@@ -68,3 +68,40 @@ def test_missing_dataset_file_is_an_error_that_names_it(tmp_path, capsys):
         study.parse_args(["--data", str(tmp_path), "--out", str(tmp_path / "o"), "--groups", "kpen"])
     err = capsys.readouterr().err
     assert "hopper_random.hdf5" in err and "hopper_expert.hdf5" in err and "offrl.collect" in err
+
+
+def test_a_study_stopped_by_sigterm_keeps_its_checkpoint_and_resumes_it(tmp_path, hopper_random_file):
+    """SIGTERM reaches the running job through the job layer, which gives it time to checkpoint at the end of its
+    epoch; run again, the study resumes that run to its end rather than starting it over."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    data = tmp_path / "data"
+    data.mkdir()
+    (data / "hopper_random.hdf5").symlink_to(hopper_random_file)
+    out = tmp_path / "study"
+    argv = [sys.executable, "-m", "experiments.study", "--data", str(data), "--out", str(out), "--preset", "toy",
+            "--groups", "rebrac", "--num_seeds", "2", "--", "--num_epochs", "400", "--updates_per_epoch", "10",
+            "--eval_every", "5", "--eval_episodes", "1"]
+    env = {**os.environ, "PYTHONPATH": str(study.ROOT)}
+    first = subprocess.Popen(argv, env=env, cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    metrics = out / "runs" / "rebrac" / "metrics.jsonl"
+    deadline = time.monotonic() + 120
+    while not (metrics.exists() and '"eval/normalized_score"' in metrics.read_text()):
+        assert first.poll() is None and time.monotonic() < deadline, first.communicate()[0]
+        time.sleep(0.1)
+    first.send_signal(signal.SIGTERM)
+    assert first.wait(timeout=120) == 1
+    log = (out / "logs" / "rebrac.log").read_text()
+    assert "stopped: SIGTERM: checkpoint of epoch" in log and (out / "runs" / "rebrac" / "checkpoint.msgpack").exists()
+    assert "stopped; run the same command again to resume" in (out / "logs" / "study.log").read_text()
+    (row,) = [json.loads(line) for line in (out / "jobs.jsonl").read_text().splitlines()]
+    assert row["job"] == "rebrac" and row["exit"] == 143 and not row["resumed"]
+    second = subprocess.run(argv, env=env, cwd=tmp_path, capture_output=True, text=True, timeout=600, check=False)
+    assert second.returncode == 0, second.stdout + second.stderr
+    rows = [json.loads(line) for line in (out / "jobs.jsonl").read_text().splitlines()]
+    assert [(r["job"], r["exit"], r["resumed"]) for r in rows] == [("rebrac", 143, False), ("rebrac", 0, True)]
+    assert json.loads((out / "runs" / "rebrac" / "final_scores.json").read_text())["updates"] == 4000
