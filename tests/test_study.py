@@ -84,7 +84,7 @@ def test_a_study_stopped_by_sigterm_keeps_its_checkpoint_and_resumes_it(tmp_path
     (data / "hopper_random.hdf5").symlink_to(hopper_random_file)
     out = tmp_path / "study"
     argv = [sys.executable, "-m", "experiments.study", "--data", str(data), "--out", str(out), "--preset", "toy",
-            "--groups", "rebrac", "--num_seeds", "2", "--", "--num_epochs", "400", "--updates_per_epoch", "10",
+            "--groups", "rebrac", "--num_seeds", "2", "--", "--num_epochs", "150", "--updates_per_epoch", "10",
             "--eval_every", "5", "--eval_episodes", "1"]
     env = {**os.environ, "PYTHONPATH": str(study.ROOT)}
     first = subprocess.Popen(argv, env=env, cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
@@ -104,4 +104,4 @@ def test_a_study_stopped_by_sigterm_keeps_its_checkpoint_and_resumes_it(tmp_path
     assert second.returncode == 0, second.stdout + second.stderr
     rows = [json.loads(line) for line in (out / "jobs.jsonl").read_text().splitlines()]
     assert [(r["job"], r["exit"], r["resumed"]) for r in rows] == [("rebrac", 143, False), ("rebrac", 0, True)]
-    assert json.loads((out / "runs" / "rebrac" / "final_scores.json").read_text())["updates"] == 4000
+    assert json.loads((out / "runs" / "rebrac" / "final_scores.json").read_text())["updates"] == 1500
