@@ -94,7 +94,8 @@ def test_a_study_stopped_by_sigterm_keeps_its_checkpoint_and_resumes_it(tmp_path
         assert first.poll() is None and time.monotonic() < deadline, first.communicate()[0]
         time.sleep(0.1)
     first.send_signal(signal.SIGTERM)
-    assert first.wait(timeout=120) == 1
+    first.communicate(timeout=120)
+    assert first.returncode == 1
     log = (out / "logs" / "rebrac.log").read_text()
     assert "stopped: SIGTERM: checkpoint of epoch" in log and (out / "runs" / "rebrac" / "checkpoint.msgpack").exists()
     assert "stopped; run the same command again to resume" in (out / "logs" / "study.log").read_text()
