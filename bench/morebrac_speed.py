@@ -175,10 +175,14 @@ def print_breakdown(config: morebrac.MoReBRACConfig, repeats: int) -> None:
                 f"+ sensitivity, scope window ({p.perturbations} perturbations)":
                     dataclasses.replace(alone, sensitivity=True, sensitivity_scope="window"),
                 f"every check of the config (scope {p.sensitivity_scope})": every}
-    seconds = {}
+    seconds, costs = {}, {}
     for name, switches in variants.items():
         vet = jax.jit(lambda wm, *w, switches=switches: candidate_statistics(spec, wm, *w, switches))
         seconds[name] = median_seconds(vet, wm, *window, repeats=repeats)
+        # counted with every perturbation at once: XLA counts a loop's body once, and batching them is a loop
+        whole = dataclasses.replace(switches, perturbation_batch=0)
+        costs[name] = compiled_cost(jax.jit(lambda wm, *w, s=whole: candidate_statistics(spec, wm, *w, s)).lower(
+            wm, *window))
 
     traj, policy, params, thresholds = round_inputs(config, 2 * b)
     settings = dataclasses.replace(morebrac.rollout_settings(p, thresholds, env), horizon=1)
@@ -186,6 +190,8 @@ def print_breakdown(config: morebrac.MoReBRACConfig, repeats: int) -> None:
     one_step = round_program(policy, settings)
     sim = Simulator(spec, env, wm)
     step = median_seconds(one_step, sim, traj, params, jax.random.PRNGKey(0), live, repeats=repeats)
+    whole = dataclasses.replace(settings, switches=dataclasses.replace(settings.switches, perturbation_batch=0))
+    costs["step"] = compiled_cost(round_program(policy, whole).lower(sim, traj, params, jax.random.PRNGKey(0), live))
     # A round writes its B x H rows to both buffers at once, in place (the buffers live in the epoch's carry).
     batch = one_step(sim, traj, params, jax.random.PRNGKey(0), live)[0]
     rows = jax.tree.map(lambda x: jnp.concatenate([x] * p.rollout_length), (batch.transitions, batch.valid))
@@ -199,19 +205,26 @@ def print_breakdown(config: morebrac.MoReBRACConfig, repeats: int) -> None:
     updates = rebrac.make_epoch(ac, config.updates_per_epoch, config.scan_unroll)
     data = random_dataset(10 * config.rebrac.batch_size, env.obs_dim, env.action_dim)
     update = median_seconds(jax.jit(updates), agent, data, repeats=max(1, repeats // 3)) / config.updates_per_epoch
+    costs["update"] = cost_per_seed_update(ac, 1, data)
 
     device = jax.devices()[0]
     print(f"device: {device.platform} {device.device_kind}; one seed; {b} candidates per round step; ReBRAC batch "
           f"{config.rebrac.batch_size}\n")
     base = seconds["prediction (encoder, refinement, decoding)"]
-    print("| part of a round step | ms | beyond the prediction, ms |\n|---|--:|--:|")
+    rate = lambda cost, t: f"{cost['flops'] / t / 1e9:,.0f} | {cost['bytes accessed'] / t / 1e9:,.1f}"
+    print("| part of a round step | ms | beyond the prediction, ms | GFLOP/s | GB/s (XLA's bytes accessed) |\n"
+          "|---|--:|--:|--:|--:|")
     for name, t in seconds.items():
-        print(f"| {name} | {1e3 * t:.1f} | {'' if t is base else f'{1e3 * (t - base):.1f}'} |")
+        print(f"| {name} | {1e3 * t:.1f} | {'' if t is base else f'{1e3 * (t - base):.1f}'} | "
+              f"{rate(costs[name], t)} |")
     print(f"| the whole round step ({p.rollout_start} starts: restart, acting, vetting, statistics) | "
-          f"{1e3 * step:.1f} | |")
+          f"{1e3 * step:.1f} | | {rate(costs['step'], step)} |")
     print(f"| writing a round's {b} x {p.rollout_length} rows to the synthetic and salient buffers | "
-          f"{1e3 * writes:.1f} | |")
-    print(f"| one ReBRAC update | {1e3 * update:.2f} | |")
+          f"{1e3 * writes:.1f} | | | |")
+    print(f"| one ReBRAC update | {1e3 * update:.2f} | | {rate(costs['update'], update)} |")
+    print("\nFLOPs and bytes are XLA's counts of each part compiled with every perturbation at once; set them against "
+          "the card's dense float32 (or TF32) matmul rate and memory bandwidth: far below both, a part is bound by "
+          "latency (kernel launches, small matmuls)")
     synthesis, updating = p.rollout_length * step + writes, p.synth_every * update
     print(f"\nsummed per round at the config's cadence: {p.rollout_length} steps of {b} rollouts take "
           f"{synthesis:.2f} s, the {p.synth_every} updates until the next round {updating:.2f} s, so a hybrid epoch "
