@@ -122,6 +122,9 @@ def parse_args(argv=None):
                         help="the groups to train, in this order (rebrac is always trained first)")
     parser.add_argument("--num_seeds", type=int, default=4, help="seeds of every arm (seeds seed .. seed + n - 1)")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--eval_seed", type=int,
+                        help="episode j of every evaluation resets with eval_seed + j, the same for every arm "
+                             "(default: ReBRAC's in this study once it has run, else 42)")
     parser.add_argument("--seed_loop", default="auto", choices=["auto", "on", "off"],
                         help="off: vmap a program's members (faster on a CPU, not bit-identical across counts)")
     parser.add_argument("--wm_time_limit_minutes", type=float, default=4.0,
@@ -155,12 +158,30 @@ class Job(NamedTuple):
     needs: tuple[str, ...] = ()  # jobs that must have ended well first
 
 
+def study_eval_seed(args, out: Path) -> int:
+    """The evaluation episodes' seed of every arm: the baseline's, once it has run, so that arms started later (with
+    another default, or another --eval_seed) still face ReBRAC's episodes; before that --eval_seed."""
+    config = out / "runs" / BASELINE / "config.yaml"
+    if config.exists():
+        import yaml
+
+        held = yaml.safe_load(config.read_text()).get("eval_seed")
+        if held is not None:
+            if args.eval_seed is not None and args.eval_seed != held:
+                raise SystemExit(f"error: --eval_seed {args.eval_seed}, but this study's ReBRAC was evaluated with "
+                                 f"eval_seed {held} ({config}); every arm is evaluated on ReBRAC's episodes: drop "
+                                 f"--eval_seed, or start another --out")
+            return int(held)
+    return 42 if args.eval_seed is None else args.eval_seed
+
+
 def plan(args) -> list[Job]:
     """The world model's job (when a model-based group runs), ReBRAC's, then each group's, in order."""
     py, out = sys.executable, args.out.resolve()
     preset = preset_args(args.preset)
     common = ["--config", str(ROOT / "configs" / f"{args.env}_{CONFIG_OF[args.dataset]}.yaml"), "--dataset", "",
-              "--dataset_path", str(data_file(args, args.dataset).resolve()), "--env", args.env]
+              "--dataset_path", str(data_file(args, args.dataset).resolve()), "--env", args.env,
+              "--eval_seed", str(study_eval_seed(args, out))]
     files = ",".join(str(data_file(args, k).resolve()) for k in WORLD_MODEL_KINDS)
     wm = ["--world_model.datasets", "[]", "--world_model.dataset_paths", f"[{files}]",
           "--world_model.cache_dir", str(out / "world_models"),

@@ -106,3 +106,20 @@ def test_a_study_stopped_by_sigterm_keeps_its_checkpoint_and_resumes_it(tmp_path
     rows = [json.loads(line) for line in (out / "jobs.jsonl").read_text().splitlines()]
     assert [(r["job"], r["exit"], r["resumed"]) for r in rows] == [("rebrac", 143, False), ("rebrac", 0, True)]
     assert json.loads((out / "runs" / "rebrac" / "final_scores.json").read_text())["updates"] == 1500
+
+
+def test_every_arm_is_evaluated_on_the_baselines_episodes(tmp_path):
+    """The evaluation episodes' seed is passed to every arm: the baseline's once it has run, whatever the training
+    default is when a later arm starts (a default that changed between launches would unpair them)."""
+    args = study.parse_args(["--status", str(tmp_path)])
+    args.eval_seed = None
+    assert study.study_eval_seed(args, tmp_path) == 42
+    args.eval_seed = 7
+    assert study.study_eval_seed(args, tmp_path) == 7
+    (tmp_path / "runs" / "rebrac").mkdir(parents=True)
+    (tmp_path / "runs" / "rebrac" / "config.yaml").write_text("eval_seed: 0\nseed: 0\n")
+    args.eval_seed = None
+    assert study.study_eval_seed(args, tmp_path) == 0
+    args.eval_seed = 7
+    with pytest.raises(SystemExit, match="evaluated with eval_seed 0"):
+        study.study_eval_seed(args, tmp_path)
