@@ -2,16 +2,20 @@
 
 Seeds x episodes environments step side by side, one jitted policy call per step for the whole batch. Episode j of
 every seed resets with seed `eval_seed + j`, so every seed and every evaluation faces the same start states.
+`python -m offrl.evaluation RUN [--eval_seed N] [--episodes N]` evaluates a finished run's saved actors again.
 """
 
 from __future__ import annotations
 
+import argparse
 from collections.abc import Callable
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from offrl.cli import ExpectedError, HelpFormatter, run_main
 from offrl.datasets import StateNormalizer
 from offrl.envs import EnvSpec, make_env, normalized_score
 from offrl.seeds import jit_seeds, padded_rows
@@ -85,3 +89,58 @@ class MJXEvaluator(Evaluator):
 
     def close(self) -> None:
         pass
+
+
+def evaluate_saved(run_dir: Path, eval_seed: int | None = None, episodes: int | None = None) -> dict[int, float]:
+    """{seed: mean D4RL-normalised score} of a run folder's final actors (`actor_seed<k>.npz`), each on episodes
+    j = 0 .. episodes - 1 reset with seed eval_seed + j, as training evaluates (the run's own settings unless given)."""
+    import yaml
+
+    from offrl.datasets import load_arrays
+    from offrl.policies import ProjectActor
+
+    config_path = run_dir / "config.yaml"
+    if not config_path.exists():
+        raise ExpectedError(f"{run_dir} holds no config.yaml: give a run folder (a sweep's: one of its settings)")
+    config = yaml.safe_load(config_path.read_text())
+    actors = sorted(run_dir.glob("actor_seed*.npz"), key=lambda p: int(p.stem.removeprefix("actor_seed")))
+    if not actors:
+        raise ExpectedError(f"{run_dir} holds no actor_seed<k>.npz: they are written when a run ends")
+    # the environment as training made it: named by the config, else by the dataset (a file's metadata, its version)
+    spec = load_arrays(config.get("dataset", ""), config.get("dataset_path", ""), config.get("env", ""))[1]
+    eval_seed = config["eval_seed"] if eval_seed is None else eval_seed
+    episodes = config["eval_episodes"] if episodes is None else episodes
+    env, scores = make_env(spec), {}
+    for path in actors:
+        with np.load(path) as weights:
+            actor = ProjectActor(dict(weights))
+        returns = []
+        for j in range(episodes):
+            obs, _ = env.reset(seed=eval_seed + j)
+            total, done = 0.0, False
+            while not done:
+                obs, reward, terminated, truncated, _ = env.step(actor(obs, None))
+                total, done = total + reward, terminated or truncated
+            returns.append(total)
+        scores[int(path.stem.removeprefix("actor_seed"))] = float(np.mean(normalized_score(spec, np.array(returns))))
+    env.close()
+    return scores
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(
+        description="Evaluate a run folder's final actors again, on the episodes of another eval_seed if asked "
+                    "(python -m offrl.evaluation RUN [--eval_seed N] [--episodes N])", formatter_class=HelpFormatter)
+    parser.add_argument("run", type=Path, help="a run folder (a sweep's: one of its settings' folders)")
+    parser.add_argument("--eval_seed", type=int, help="episode j resets with eval_seed + j (default: the run's)")
+    parser.add_argument("--episodes", type=int, help="episodes per seed (default: the run's eval_episodes)")
+    args = parser.parse_args(argv)
+    scores = evaluate_saved(args.run, args.eval_seed, args.episodes)
+    for seed, score in scores.items():
+        print(f"seed {seed}: {score:.4f}")
+    values = np.array(list(scores.values()))
+    print(f"mean {values.mean():.4f} +/- {values.std():.4f} (std over seeds)")
+
+
+if __name__ == "__main__":
+    run_main(main)

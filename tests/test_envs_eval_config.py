@@ -1,4 +1,5 @@
 import glob
+import json
 
 import jax
 import jax.numpy as jnp
@@ -151,3 +152,22 @@ def test_actor_apply_is_jittable_on_batches():
     ac, params = tiny_actor_params(2)
     out = jax.jit(jax.vmap(ac.actor.apply))(params, jnp.zeros((2, 5, 11)))
     assert out.shape == (2, 5, 3) and float(jnp.abs(out).max()) <= 1.0
+
+
+def test_a_finished_runs_saved_actors_score_again_what_training_recorded(tmp_path, hopper_random_file):
+    """`python -m offrl.evaluation RUN` steps the exported actors (numpy) on the run's own episodes: the scores
+    training recorded with its jitted policy, up to float rounding; another eval_seed gives other episodes."""
+    from algorithms import rebrac
+    from offrl import evaluation
+
+    rebrac.main(["--dataset_path", hopper_random_file, "--output_dir", str(tmp_path), "--run_name", "r",
+                 "--num_epochs", "2", "--updates_per_epoch", "20", "--eval_every", "2", "--eval_episodes", "3",
+                 "--num_seeds", "2", "--seed", "3", "--eval_seed", "5", "--wandb_mode", "disabled",
+                 "--rebrac.hidden_dim", "16", "--rebrac.num_layers", "1", "--rebrac.batch_size", "32"])
+    run = tmp_path / "r"
+    recorded = json.loads((run / "final_scores.json").read_text())["normalized_score"]["per_seed"]
+    again = evaluation.evaluate_saved(run)
+    assert list(again) == [3, 4]
+    np.testing.assert_allclose(list(again.values()), recorded, rtol=1e-4)
+    other = evaluation.evaluate_saved(run, eval_seed=6, episodes=2)
+    assert list(other) == [3, 4] and not np.allclose(list(other.values()), recorded, rtol=1e-4)
