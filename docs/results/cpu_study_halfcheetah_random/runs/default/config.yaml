@@ -1,5 +1,5 @@
 dataset: ''
-dataset_path: /work/study/data/halfcheetah_random.hdf5
+dataset_path: DATA/halfcheetah_random.hdf5
 env: halfcheetah
 seed: 0
 num_seeds: 6
@@ -14,7 +14,7 @@ eval_seed: 42
 eval_backend: gymnasium
 time_limit_minutes: 0.0
 normalize_states: false
-output_dir: /work/study/halfcheetah_random/runs
+output_dir: OUT/runs
 run_name: default
 wandb_mode: disabled
 wandb_project: morebrac
@@ -77,9 +77,9 @@ morebrac:
 world_model:
   datasets: []
   dataset_paths:
-  - /work/study/data/halfcheetah_random.hdf5
-  - /work/study/data/halfcheetah_medium.hdf5
-  - /work/study/data/halfcheetah_expert.hdf5
+  - DATA/halfcheetah_random.hdf5
+  - DATA/halfcheetah_medium.hdf5
+  - DATA/halfcheetah_expert.hdf5
   history: 10
   lstm_layers: 2
   lstm_hidden: 64
@@ -105,4 +105,4 @@ world_model:
   vae_batch_size: 256
   vae_lr: 0.001
   seed: 0
-  cache_dir: /work/study/halfcheetah_random/world_models
+  cache_dir: OUT/world_models

@@ -1,5 +1,5 @@
 dataset: ''
-dataset_path: /work/study/data/walker2d_random.hdf5
+dataset_path: DATA/walker2d_random.hdf5
 env: walker2d
 seed: 0
 num_seeds: 6
@@ -14,7 +14,7 @@ eval_seed: 42
 eval_backend: gymnasium
 time_limit_minutes: 0.0
 normalize_states: false
-output_dir: /work/study/walker2d_random/runs
+output_dir: OUT/runs
 run_name: rebrac
 wandb_mode: disabled
 wandb_project: morebrac
