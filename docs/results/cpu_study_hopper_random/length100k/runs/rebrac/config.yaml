@@ -1,0 +1,42 @@
+dataset: ''
+dataset_path: DATA/hopper_random.hdf5
+env: hopper
+seed: 0
+num_seeds: 4
+num_devices: 0
+seed_loop: auto
+num_epochs: 100
+updates_per_epoch: 1000
+scan_unroll: 1
+eval_every: 5
+eval_episodes: 10
+eval_seed: 0
+eval_backend: gymnasium
+time_limit_minutes: 0.0
+normalize_states: false
+output_dir: OUT100k/runs
+run_name: rebrac
+wandb_mode: disabled
+wandb_project: morebrac
+wandb_group: ''
+wandb_name: ''
+resume: ''
+sweep: []
+rebrac:
+  actor_lr: 0.001
+  critic_lr: 0.001
+  hidden_dim: 64
+  num_layers: 3
+  actor_layer_norm: false
+  critic_layer_norm: true
+  num_critics: 2
+  batch_size: 256
+  gamma: 0.99
+  tau: 0.005
+  policy_noise: 0.2
+  noise_clip: 0.5
+  policy_freq: 2
+  actor_bc_coef: 0.001
+  critic_bc_coef: 0.01
+  normalize_q: true
+  fused_critic: false
