@@ -37,6 +37,7 @@ from corl_processes import write_stubs
 from offrl.cli import HelpFormatter
 from offrl.datasets import read_d4rl_file
 from offrl.envs import env_spec, make_env, normalized_score
+from offrl.evaluation import episode_returns
 from offrl.policies import ProjectActor
 
 SATURATED, STUCK_STD = 0.99, 0.01
@@ -163,16 +164,9 @@ def train_corl(args, out: Path) -> list[Path]:
 
 
 def episode_score(actor: ProjectActor, args) -> float:
-    spec, scores = env_spec(args.env), []
-    env = make_env(spec)
-    for j in range(args.episodes):
-        obs, _ = env.reset(seed=j)
-        total, done = 0.0, False
-        while not done:
-            obs, reward, terminated, truncated, _ = env.step(actor(obs, None))
-            total, done = total + reward, terminated or truncated
-        scores.append(float(normalized_score(spec, total)))
-    return float(np.mean(scores))
+    spec = env_spec(args.env)
+    returns = episode_returns(lambda obs: actor(obs, None), make_env(spec), 0, args.episodes)
+    return float(np.mean(normalized_score(spec, returns)))
 
 
 def describe(path: Path, probes: np.ndarray, args) -> dict:

@@ -114,17 +114,24 @@ def evaluate_saved(run_dir: Path, eval_seed: int | None = None, episodes: int | 
     for path in actors:
         with np.load(path) as weights:
             actor = ProjectActor(dict(weights))
-        returns = []
-        for j in range(episodes):
-            obs, _ = env.reset(seed=eval_seed + j)
-            total, done = 0.0, False
-            while not done:
-                obs, reward, terminated, truncated, _ = env.step(actor(obs, None))
-                total, done = total + reward, terminated or truncated
-            returns.append(total)
-        scores[int(path.stem.removeprefix("actor_seed"))] = float(np.mean(normalized_score(spec, np.array(returns))))
+        returns = episode_returns(lambda obs, actor=actor: actor(obs, None), env, eval_seed, episodes)
+        scores[int(path.stem.removeprefix("actor_seed"))] = float(np.mean(normalized_score(spec, returns)))
     env.close()
     return scores
+
+
+def episode_returns(act: Callable, env, eval_seed: int, episodes: int) -> np.ndarray:
+    """Undiscounted returns of `act(obs) -> action`, one environment stepped alone, on episodes j = 0 .. episodes - 1
+    reset with seed eval_seed + j."""
+    returns = []
+    for j in range(episodes):
+        obs, _ = env.reset(seed=eval_seed + j)
+        total, done = 0.0, False
+        while not done:
+            obs, reward, terminated, truncated, _ = env.step(act(obs))
+            total, done = total + reward, terminated or truncated
+        returns.append(total)
+    return np.array(returns)
 
 
 def main(argv=None) -> None:
