@@ -71,6 +71,9 @@ class MoReBRACParams:
     E_max: str = "q0.99"  # truncation threshold
     keep_falls: bool = False  # a candidate predicted terminal (a fall) is exempt from E_t and E_max
     done_at_truncation: bool = False  # the last kept transition before a truncation gets done = 1 (authors' code)
+    # Another draw of the rollouts' randomness (starts, action noise, dropout, perturbations) on the same seed: the
+    # offline updates and batch keys stay the seed's, so a paired comparison can tell a setting from its draw.
+    synthesis_draw: int = 0  # 0: the seed's own draw
     S_t: str = "q0.95"  # sensitivity threshold (variance of the predictions under perturbed inputs)
     sensitivity_statistic: str = "delta"  # variance of the predicted change; "next_state": of s' (the paper's)
     sensitivity_scope: str = "window"  # perturb the whole window ("window") or the current (s, a) only ("last")
@@ -114,7 +117,8 @@ class MoReBRACParams:
         for name in ("synth_every", "rollouts", "rollout_length", "synthetic_capacity", "salient_capacity",
                      "perturbations", "mc_passes", "calibration_windows"):
             at_least(self, name, 1)
-        for name in ("warmup_updates", "exploration_noise", "K_pen", "perturbation_sigma", "perturbation_batch"):
+        for name in ("warmup_updates", "exploration_noise", "K_pen", "perturbation_sigma", "perturbation_batch",
+                     "synthesis_draw"):
             at_least(self, name, 0)
         in_range(self, "salient_quantile", 0, 0.5, low_open=True)
         for name in ("offline_fraction", "synthetic_fraction", "salient_fraction"):
@@ -341,7 +345,7 @@ def make_morebrac(config: MoReBRACConfig, env: EnvSpec, thresholds: Thresholds, 
 
         def chunk(state, _):
             agent = state.agent
-            key, k_synth, k_batch = jax.random.split(agent.key, 3)
+            key, k_synth, k_batch = round_keys(agent.key, hparams.synthesis_draw)
             state, stats = synthesis_round(state._replace(agent=agent._replace(key=key)), data, k_synth)
             if hparams.hybrid_sampling:
                 batches = hybrid_batches(k_batch, data.offline, state, hparams, rows, agent_hparams.batch_size)
@@ -358,6 +362,15 @@ def make_morebrac(config: MoReBRACConfig, env: EnvSpec, thresholds: Thresholds, 
     return Algorithm(name=name, init=init, epoch=hybrid_epoch,
                      policy_params=lambda state: state.agent.actor.params, act=actor_critic.actor.apply,
                      warmup_epoch=warmup_epoch, warmup_epochs=warmup_epochs)
+
+
+def round_keys(key, synthesis_draw: int = 0):
+    """(the agent's next key, the synthesis round's key, the batches' key) of one round; a nonzero draw changes only
+    the round's, so the agent's key chain, and with it the offline updates' keys, stays the seed's."""
+    key, k_synth, k_batch = jax.random.split(key, 3)
+    if synthesis_draw:
+        k_synth = jax.random.fold_in(k_synth, synthesis_draw)
+    return key, k_synth, k_batch
 
 
 def calibrate_thresholds(p: MoReBRACParams, wm_spec, wm, traj, seed: int,

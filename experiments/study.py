@@ -98,6 +98,11 @@ ABLATIONS = {
                                 teaches="without hybrid batches"),
 }
 GROUPS.update(ABLATIONS)
+# The defaults on other synthesis draws (the same seeds, offline updates and episodes): how far an arm lands from the
+# defaults by its draw alone, the yardstick the scan's "to the defaults" column is read against. Not in the scan.
+DRAWS = {f"draw{d}": Group("morebrac", ("--morebrac.synthesis_draw", str(d)),
+                           teaches=f"the defaults on synthesis draw {d} (the seeds' own is draw 0)") for d in (1, 2)}
+GROUPS.update(DRAWS)
 
 
 def preset_args(name: str) -> dict:

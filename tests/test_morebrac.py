@@ -484,6 +484,20 @@ def test_ablation_configs_reach_the_algorithm(world, hopper_random_file):
         morebrac.make_morebrac(config, env_spec("hopper"), thresholds, StateNormalizer.identity(11))
 
 
+def test_a_synthesis_draw_changes_the_rounds_key_only():
+    key = jax.random.PRNGKey(3)
+    own = morebrac.round_keys(key)
+    assert all(np.array_equal(a, b) for a, b in zip(own, jax.random.split(key, 3)))
+    assert all(np.array_equal(a, b) for a, b in zip(own, morebrac.round_keys(key, 0)))
+    for draw in (1, 2):
+        agent_key, synth_key, batch_key = morebrac.round_keys(key, draw)
+        assert np.array_equal(agent_key, own[0]) and np.array_equal(batch_key, own[2])
+        assert not np.array_equal(synth_key, own[1])
+    assert not np.array_equal(morebrac.round_keys(key, 1)[1], morebrac.round_keys(key, 2)[1])
+    with pytest.raises(ValueError, match="synthesis_draw"):
+        MoReBRACParams(synthesis_draw=-1).validate()
+
+
 def test_a_threshold_that_passes_no_real_window_is_warned_about():
     stats = {"p": np.linspace(1, 5, 50), "sensitivity": np.linspace(0, 1, 50), "mc_std": np.linspace(0, 1, 50)}
     p = MoReBRACParams(E_t="-1", E_max="0.5")
