@@ -98,11 +98,6 @@ ABLATIONS = {
                                 teaches="without hybrid batches"),
 }
 GROUPS.update(ABLATIONS)
-# The defaults on other synthesis draws (the same seeds, offline updates and episodes): how far an arm lands from the
-# defaults by its draw alone, the yardstick the scan's "to the defaults" column is read against. Not in the scan.
-DRAWS = {f"draw{d}": Group("morebrac", ("--morebrac.synthesis_draw", str(d)),
-                           teaches=f"the defaults on synthesis draw {d} (the seeds' own is draw 0)") for d in (1, 2)}
-GROUPS.update(DRAWS)
 
 
 def preset_args(name: str) -> dict:
@@ -130,6 +125,10 @@ def parse_args(argv=None):
     parser.add_argument("--eval_seed", type=int,
                         help="episode j of every evaluation resets with eval_seed + j, the same for every arm "
                              "(default: ReBRAC's in this study once it has run, else 42)")
+    parser.add_argument("--synthesis_draw", type=int, default=0,
+                        help="train the MoReBRAC groups on another draw of the rollouts' randomness "
+                             "(morebrac.synthesis_draw), as runs <group>_draw<N> beside the draw-0 ones, paired with "
+                             "the same ReBRAC: how far an arm moves by its draw alone")
     parser.add_argument("--seed_loop", default="auto", choices=["auto", "on", "off"],
                         help="off: vmap a program's members (faster on a CPU, not bit-identical across counts)")
     parser.add_argument("--wm_time_limit_minutes", type=float, default=4.0,
@@ -149,6 +148,8 @@ def parse_args(argv=None):
             parser.error(f"no dataset file {', '.join(missing)}: collect it with python -m offrl.collect")
         if args.num_seeds < 2:
             parser.error("--num_seeds must be at least 2: a paired standard error needs two seeds")
+        if args.synthesis_draw < 0:
+            parser.error(f"--synthesis_draw must be 0 or more, got {args.synthesis_draw}")
     return args
 
 
@@ -161,6 +162,7 @@ class Job(NamedTuple):
     command: list[str]
     run_dir: Path | None  # training jobs: skipped when finished, resumed from their checkpoint when started
     needs: tuple[str, ...] = ()  # jobs that must have ended well first
+    group: str = ""  # the GROUPS entry it trains (the name, but for a --synthesis_draw run's suffix)
 
 
 def study_eval_seed(args, out: Path) -> int:
@@ -195,16 +197,19 @@ def plan(args) -> list[Job]:
     jobs = []
     if any(GROUPS[g].algorithm != "rebrac" for g in names):
         jobs.append(Job("stage1", [py, "-m", "world_model.train", *common, *wm], None))
-    for name in names:
-        group = GROUPS[name]
+    for group_name in names:
+        group = GROUPS[group_name]
+        model_based = group.algorithm != "rebrac"
+        draw = ["--morebrac.synthesis_draw", str(args.synthesis_draw)] if model_based and args.synthesis_draw else []
+        name = f"{group_name}_draw{args.synthesis_draw}" if draw else group_name
         command = [py, str(ROOT / "algorithms" / f"{group.algorithm}.py"), *common, "--num_seeds", str(args.num_seeds),
                    "--seed", str(args.seed), "--seed_loop", args.seed_loop, "--eval_every", str(preset["eval_every"]),
                    "--output_dir", str(out / "runs"), "--run_name", name, "--wandb_mode", "disabled",
                    *preset["train"].get("all", []), *preset["train"].get(group.algorithm, []), *group.overrides,
-                   *[word for entry in group.sweep for word in ("--sweep", entry)], *args.extra]
-        if group.algorithm != "rebrac":
+                   *draw, *[word for entry in group.sweep for word in ("--sweep", entry)], *args.extra]
+        if model_based:
             command += wm
-        jobs.append(Job(name, command, out / "runs" / name, () if group.algorithm == "rebrac" else ("stage1",)))
+        jobs.append(Job(name, command, out / "runs" / name, ("stage1",) if model_based else (), group_name))
     return jobs
 
 
@@ -308,7 +313,7 @@ def members(job: Job, args) -> int:
     if job.run_dir is None:
         return 0
     grid = 1
-    for entry in GROUPS[job.name].sweep:
+    for entry in GROUPS[job.group or job.name].sweep:
         grid *= len(entry.partition("=")[2].split(","))
     return grid * args.num_seeds
 
@@ -317,7 +322,8 @@ def members(job: Job, args) -> int:
 def arms(out: Path) -> dict[str, Path]:
     """{arm label: plain run folder} of every run under out/runs, a sweep's settings as arms of their own."""
     found = {}
-    order = lambda d: (list(GROUPS).index(d.name) if d.name in GROUPS else len(GROUPS), d.name)  # baseline first
+    group_of = lambda name: name.rsplit("_draw", 1)[0]  # a --synthesis_draw run sorts beside its group's draw 0
+    order = lambda d: (list(GROUPS).index(group_of(d.name)) if group_of(d.name) in GROUPS else len(GROUPS), d.name)
     for run_dir in sorted((out / "runs").iterdir(), key=order) if (out / "runs").exists() else []:
         sweep = run_dir / "sweep.json"
         if sweep.exists():

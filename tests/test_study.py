@@ -123,3 +123,21 @@ def test_every_arm_is_evaluated_on_the_baselines_episodes(tmp_path):
     args.eval_seed = 7
     with pytest.raises(SystemExit, match="evaluated with eval_seed 0"):
         study.study_eval_seed(args, tmp_path)
+
+
+def test_a_synthesis_draw_trains_the_model_based_groups_again_beside_draw_zero(tmp_path):
+    for kind in ("random", "medium", "expert"):
+        (tmp_path / f"hopper_{kind}.hdf5").touch()
+    base = ["--data", str(tmp_path), "--out", str(tmp_path / "o"), "--groups", "default", "kpen"]
+    args = study.parse_args([*base, "--synthesis_draw", "1"])
+    jobs = {job.name: job for job in study.plan(args)}
+    assert list(jobs) == ["stage1", "rebrac", "default_draw1", "kpen_draw1"]
+    assert "--morebrac.synthesis_draw" not in jobs["rebrac"].command  # one ReBRAC pairs every draw
+    for name in ("default_draw1", "kpen_draw1"):
+        command = jobs[name].command
+        assert command[command.index("--morebrac.synthesis_draw") + 1] == "1"
+        assert command[command.index("--run_name") + 1] == name and jobs[name].run_dir.name == name
+    assert study.members(jobs["kpen_draw1"], args) == 2 * args.num_seeds
+    assert [job.name for job in study.plan(study.parse_args(base))] == ["stage1", "rebrac", "default", "kpen"]
+    with pytest.raises(SystemExit):
+        study.parse_args([*base, "--synthesis_draw", "-1"])
