@@ -63,10 +63,10 @@ def rollout_mjx(env_name: str, policy_name: str, shares: list[int], noise: float
     import jax.numpy as jnp
 
     spec = env_spec(env_name)
-    program, weights = _mjx_collector(spec.name, policy_name, noise, episode_steps or spec.max_episode_steps,
-                                      max(shares))
+    program, weights = _mjx_collector(spec.name, policy_name, max(shares))
     keys = jax.vmap(jax.random.PRNGKey)(jnp.arange(len(shares)) + seed * 1000)
-    rows = jax.device_get(program(keys, weights))
+    limit = episode_steps or spec.max_episode_steps
+    rows = jax.device_get(program(keys, weights, jnp.float32(noise), jnp.int32(limit)))
     names = ("observations", "actions", "rewards", "terminals", "timeouts", "next_observations", "qpos", "qvel")
     parts = []
     for w, n in enumerate(shares):
@@ -78,8 +78,9 @@ def rollout_mjx(env_name: str, policy_name: str, shares: list[int], noise: float
 
 
 @functools.cache
-def _mjx_collector(env_name: str, policy_name: str, noise: float, limit: int, length: int):
-    """(program(keys [W], weights) -> rows [W, length, ...], weights), compiled once per setting."""
+def _mjx_collector(env_name: str, policy_name: str, length: int):
+    """(program(keys [W], weights, noise, time limit) -> rows [W, length, ...], weights), compiled once per task,
+    policy and length: the noise and the limit are arguments, so collections that differ in them share a program."""
     import jax
     import jax.numpy as jnp
 
@@ -99,7 +100,7 @@ def _mjx_collector(env_name: str, policy_name: str, noise: float, limit: int, le
                 jax.random.uniform(k_vel, (nv,), minval=-scale, maxval=scale))
         return initial_data(env, qpos, qvel)
 
-    def env_rollout(key, weights):
+    def env_rollout(key, weights, noise, limit):
         def one_step(carry, key):
             data, t = carry
             k_act, k_noise, k_reset = jax.random.split(key, 3)
@@ -115,7 +116,7 @@ def _mjx_collector(env_name: str, policy_name: str, noise: float, limit: int, le
         k_start, k_steps = jax.random.split(key)
         return jax.lax.scan(one_step, (reset(k_start), jnp.int32(0)), jax.random.split(k_steps, length))[1]
 
-    return jax.jit(jax.vmap(env_rollout, in_axes=(0, None))), weights
+    return jax.jit(jax.vmap(env_rollout, in_axes=(0, None, None, None))), weights
 
 
 def _rollout_job(args):

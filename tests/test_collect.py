@@ -142,9 +142,9 @@ def test_mjx_collection_follows_d4rls_layout_and_repeats_byte_for_byte(tmp_path)
         np.testing.assert_array_equal(part["next_observations"][inside], part["observations"][inside + 1])
         assert np.abs(part["actions"]).max() <= 1 and part["actions"].std() > 0.5
     a, b = tmp_path / "a.hdf5", tmp_path / "b.hdf5"
-    for path in (a, b):
-        collect("halfcheetah", "random", 40, str(path), workers=2, seed=4, backend="mjx")
+    for path in (a, b):  # shares of 30 and 29 again: the program compiled above (noise and limit are its arguments)
+        collect("halfcheetah", "random", 59, str(path), noise=0.1, workers=2, seed=4, backend="mjx")
     assert a.read_bytes() == b.read_bytes()
     with h5py.File(a) as f:
-        assert f["metadata/backend"][()].decode() == "mjx" and f["observations"].shape == (40, 17)
-        assert f["timeouts"][19] and f["timeouts"][39] and not f["terminals"][()].any()
+        assert f["metadata/backend"][()].decode() == "mjx" and f["observations"].shape == (59, 17)
+        assert f["timeouts"][29] and f["timeouts"][58] and not f["timeouts"][11] and not f["terminals"][()].any()

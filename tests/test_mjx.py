@@ -27,21 +27,31 @@ def test_reset_states_are_gymnasiums(name):
         np.testing.assert_allclose(observe(env, SimpleNamespace(qpos=qpos, qvel=qvel)), obs, atol=1e-12)
 
 
-def test_hopper_steps_as_mujoco_c_until_it_falls():
-    """Random actions make the hopper fall within a few dozen steps: every observation until then within 1e-4 of
-    Gymnasium's (float32 against float64), rewards within 1e-3, and the same step terminates."""
-    spec = ENV_SPECS["hopper"]
-    env, gym_env = make_mjx_env(spec), make_env(spec)
-    gym_env.reset(seed=3)
-    actions = np.random.default_rng(0).uniform(-1, 1, (60, spec.action_dim))
+HOPPER_ACTIONS = np.random.default_rng(0).uniform(-1, 1, (60, ENV_SPECS["hopper"].action_dim))
+
+
+@pytest.fixture(scope="module")
+def hopper_rollout():
+    """60 random actions from reset seed 3, traced once (MJX's step is slow to trace): the steps test runs the
+    program, the precision test reads it."""
+    env = make_mjx_env(ENV_SPECS["hopper"])
 
     def one_step(data, action):
         data, *out = step(env, data, action)
         return data, out
 
     rollout = jax.jit(lambda qpos, qvel, actions: jax.lax.scan(one_step, initial_data(env, qpos, qvel), actions)[1])
-    obs, rewards, ended = map(np.asarray, rollout(*reset_state(env, 3), jnp.asarray(actions)))
-    for t, action in enumerate(actions):
+    return rollout.lower(*reset_state(env, 3), jnp.asarray(HOPPER_ACTIONS))
+
+
+def test_hopper_steps_as_mujoco_c_until_it_falls(hopper_rollout):
+    """Random actions make the hopper fall within a few dozen steps: every observation until then within 1e-4 of
+    Gymnasium's (float32 against float64), rewards within 1e-3, and the same step terminates."""
+    spec = ENV_SPECS["hopper"]
+    env, gym_env = make_mjx_env(spec), make_env(spec)
+    gym_env.reset(seed=3)
+    obs, rewards, ended = map(np.asarray, hopper_rollout.compile()(*reset_state(env, 3), jnp.asarray(HOPPER_ACTIONS)))
+    for t, action in enumerate(HOPPER_ACTIONS):
         gym_obs, gym_reward, gym_terminated, _, _ = gym_env.step(action)
         np.testing.assert_allclose(obs[t], gym_obs, atol=1e-4, err_msg=f"step {t}")
         assert abs(rewards[t] - gym_reward) < 1e-3 and ended[t] == gym_terminated, t
@@ -72,14 +82,10 @@ def test_the_evaluator_returns_gymnasiums_returns():
     np.testing.assert_allclose(got, expected, rtol=2e-3, atol=0.05)
 
 
-def test_the_physics_is_traced_at_full_float32_precision():
-    # JAX lets a GPU run default-precision products in TF32; a CPU cannot show it in numbers, only in the program
+def test_the_physics_is_traced_at_full_float32_precision(hopper_rollout):
+    # JAX lets a GPU run default-precision products in TF32; a CPU cannot show it in numbers, only in the program:
+    # the reset's forward pass and every step's products, all in the rollout's program
     import re
 
-    env = make_mjx_env(ENV_SPECS["hopper"])
-    qpos, qvel = reset_state(env, 0)
-    data = jax.jit(lambda q, v: initial_data(env, q, v))(qpos, qvel)
-    for program in (jax.jit(lambda q, v: initial_data(env, q, v)).lower(qpos, qvel),
-                    jax.jit(lambda d, a: step(env, d, a)).lower(data, jnp.zeros(3))):
-        dots = re.findall(r"stablehlo\.dot_general .*", program.as_text())
-        assert dots and all("precision = [HIGHEST, HIGHEST]" in dot for dot in dots)
+    dots = re.findall(r"stablehlo\.dot_general .*", hopper_rollout.as_text())
+    assert dots and all("precision = [HIGHEST, HIGHEST]" in dot for dot in dots)
