@@ -1,0 +1,109 @@
+dataset: ''
+dataset_path: DATA/hopper_random.hdf5
+env: hopper
+seed: 0
+num_seeds: 4
+num_devices: 0
+seed_loop: auto
+num_epochs: 30
+updates_per_epoch: 1000
+scan_unroll: 1
+eval_every: 5
+eval_episodes: 10
+eval_seed: 0
+eval_backend: gymnasium
+time_limit_minutes: 0.0
+normalize_states: false
+output_dir: OUT/runs/lp_draw1
+run_name: 00-l_p=q0.05
+wandb_mode: disabled
+wandb_project: morebrac
+wandb_group: ''
+wandb_name: ''
+resume: ''
+sweep: []
+rebrac:
+  actor_lr: 0.001
+  critic_lr: 0.001
+  hidden_dim: 64
+  num_layers: 3
+  actor_layer_norm: false
+  critic_layer_norm: true
+  num_critics: 2
+  batch_size: 256
+  gamma: 0.99
+  tau: 0.005
+  policy_noise: 0.2
+  noise_clip: 0.5
+  policy_freq: 2
+  actor_bc_coef: 0.001
+  critic_bc_coef: 0.01
+  normalize_q: true
+  fused_critic: false
+morebrac:
+  warmup_updates: 10000
+  synth_every: 1000
+  rollouts: 2000
+  rollout_length: 5
+  rollout_start: reset
+  exploration_noise: 0.1
+  synthetic_capacity: 200000
+  salient_capacity: 20000
+  salient_quantile: 0.1
+  offline_fraction: 0.6
+  synthetic_fraction: 0.3
+  salient_fraction: 0.1
+  E_t: q0.95
+  E_max: q0.99
+  keep_falls: false
+  done_at_truncation: false
+  synthesis_draw: 1
+  S_t: q0.95
+  sensitivity_statistic: delta
+  sensitivity_scope: window
+  D_t: q0.95
+  l_p: q0.05
+  K_pen: 1.0
+  perturbations: 10
+  perturbation_sigma: 0.01
+  perturbation_batch: 5
+  mc_passes: 3
+  calibration_windows: 2000
+  use_vae: true
+  use_mc_dropout: true
+  use_sensitivity: true
+  use_reward_penalty: true
+  use_prb: true
+  hybrid_sampling: true
+world_model:
+  datasets: []
+  dataset_paths:
+  - DATA/hopper_random.hdf5
+  - DATA/hopper_medium.hdf5
+  - DATA/hopper_expert.hdf5
+  history: 10
+  lstm_layers: 2
+  lstm_hidden: 64
+  gru_hidden: 128
+  lstm_schedule: auto
+  refinement: true
+  dropout: 0.1
+  horizon: 5
+  batch_size: 128
+  lr: 0.001
+  weight_decay: 1.0e-05
+  grad_clip: 1.0
+  max_epochs: 8
+  steps_per_epoch: 150
+  patience: 4
+  time_limit_minutes: 4.0
+  val_fraction: 0.1
+  val_windows: 2000
+  vae_hidden: 128
+  vae_latent: 0
+  vae_kl_weight: 0.5
+  vae_steps: 1500
+  vae_batch_size: 256
+  vae_lr: 0.001
+  seed: 0
+  cache_dir: OUT/world_models
