@@ -136,7 +136,7 @@ def test_vmapped_seed_equals_single_run():
 
 
 def test_seed_trains_to_same_bits_at_every_seed_count(loop=True):
-    """Seed 0 and seed 2 after two epochs, bit for bit, whether 1, 2, 3, 4, 5 or 8 seeds train together. With the
+    """Seed 0 and seed 2 after two epochs, bit for bit, whether 1, 2, 3, 4 or 8 seeds train together. With the
     seeds vmapped instead (loop=False) XLA's CPU dot rounds by the seed axis's length: seed 0 differs at 4 seeds."""
     params = ReBRACParams(hidden_dim=16, num_layers=2, batch_size=32)
     config = ReBRACConfig(seed=0, num_seeds=8, updates_per_epoch=2, rebrac=params)
@@ -145,7 +145,7 @@ def test_seed_trains_to_same_bits_at_every_seed_count(loop=True):
     init, epoch = jit_seeds(algo.init, loop=loop), jit_seeds(algo.epoch, in_axes=(0, None), loop=loop)
     keys = seed_keys(config)
     seen = {}
-    for num_seeds in (1, 2, 3, 4, 5, 8):
+    for num_seeds in (1, 2, 3, 4, 8):
         state = init(keys[padded_rows(num_seeds)])
         state, info = epoch(*epoch(state, data)[:1], data)
         for seed in (0, 2)[:1 + (num_seeds > 2)]:

@@ -41,7 +41,8 @@ def test_toy_study_pairs_sweep_members_with_rebrac_and_skips_them_when_run_again
     (data / "hopper_random.hdf5").symlink_to(hopper_random_file)
     out = tmp_path / "study"
     argv = ["--data", str(data), "--out", str(out), "--preset", "toy", "--groups", "bc", "--num_seeds", "2",
-            "--", "--num_epochs", "2", "--updates_per_epoch", "10", "--eval_every", "1", "--eval_episodes", "1"]
+            "--", "--num_epochs", "2", "--updates_per_epoch", "10", "--eval_every", "1", "--eval_episodes", "1",
+            "--rebrac.num_layers", "1"]  # one hidden layer: smaller programs to compile; the pairing needs no depth
     assert study.main(argv) == 0
     report = json.loads((out / "report.json").read_text())["arms"]
     assert list(report) == ["rebrac", "bc: actor_bc_coef=0.001", "bc: actor_bc_coef=0.1"]  # baseline first
@@ -85,7 +86,7 @@ def test_a_study_stopped_by_sigterm_keeps_its_checkpoint_and_resumes_it(tmp_path
     out = tmp_path / "study"
     argv = [sys.executable, "-m", "experiments.study", "--data", str(data), "--out", str(out), "--preset", "toy",
             "--groups", "rebrac", "--num_seeds", "2", "--", "--num_epochs", "150", "--updates_per_epoch", "10",
-            "--eval_every", "5", "--eval_episodes", "1"]
+            "--eval_every", "5", "--eval_episodes", "1", "--rebrac.num_layers", "1"]
     env = {**os.environ, "PYTHONPATH": str(study.ROOT)}
     first = subprocess.Popen(argv, env=env, cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
     metrics = out / "runs" / "rebrac" / "metrics.jsonl"
