@@ -44,7 +44,8 @@ class ReBRACParams:
     actor_bc_coef: float = 1e-3  # beta1
     critic_bc_coef: float = 1e-3  # beta2
     normalize_q: bool = True  # lambda = 1 / mean|Q| in the actor loss
-    # the critics' hidden layers as fused Pallas kernels (offrl/fused.py): the same values as XLA's
+    # the critics' hidden layers as fused Pallas kernels (offrl/fused.py): the same values as XLA's, slower on an
+    # H200 at every seed count (docs/benchmarks.md), so off
     fused_critic: bool = False
 
     def validate(self) -> None:
