@@ -162,7 +162,7 @@ class Job(NamedTuple):
     command: list[str]
     run_dir: Path | None  # training jobs: skipped when finished, resumed from their checkpoint when started
     needs: tuple[str, ...] = ()  # jobs that must have ended well first
-    group: str = ""  # the GROUPS entry it trains (the name, but for a --synthesis_draw run's suffix)
+    group: str = ""  # the GROUPS entry a training job trains (its name without a --synthesis_draw suffix)
 
 
 def study_eval_seed(args, out: Path) -> int:
@@ -313,7 +313,7 @@ def members(job: Job, args) -> int:
     if job.run_dir is None:
         return 0
     grid = 1
-    for entry in GROUPS[job.group or job.name].sweep:
+    for entry in GROUPS[job.group].sweep:
         grid *= len(entry.partition("=")[2].split(","))
     return grid * args.num_seeds
 
