@@ -149,7 +149,7 @@ def threshold_order_warning(p: "MoReBRACParams") -> str:
 class MoReBRACConfig(TrainConfig):
     algorithm: ClassVar[str] = "morebrac"  # what its run folders hold (run.json)
     corl_hints: ClassVar[dict] = REBRAC_CORL_KEYS  # CORL's ReBRAC flags name this `rebrac` section's fields
-    resume_overrides: ClassVar[tuple[str, ...]] = ("rebrac.fused_critic", "morebrac.perturbation_batch")  # not trained
+    resume_overrides: ClassVar[tuple[str, ...]] = ("morebrac.perturbation_batch",)  # memory, not what is trained
     # thresholds are calibrated per setting and read as per-member arrays (`member_sweep`)
     sweepable: ClassVar[tuple[str, ...]] = REBRAC_SWEEPABLE + tuple(f"morebrac.{name}" for name in (
         "exploration_noise", "salient_quantile", "K_pen", "perturbation_sigma", *THRESHOLD_FIELDS))

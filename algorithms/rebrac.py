@@ -44,9 +44,6 @@ class ReBRACParams:
     actor_bc_coef: float = 1e-3  # beta1
     critic_bc_coef: float = 1e-3  # beta2
     normalize_q: bool = True  # lambda = 1 / mean|Q| in the actor loss
-    # the critics' hidden layers as fused Pallas kernels (offrl/fused.py): the same values as XLA's, slower on an
-    # H200 at every seed count (docs/benchmarks.md), so off
-    fused_critic: bool = False
 
     def validate(self) -> None:
         check_td_learning(self, ("actor_lr", "critic_lr"))
@@ -57,8 +54,6 @@ class ReBRACParams:
         if self.actor_layer_norm:
             raise FieldError("actor_layer_norm", "must be false: the exported actors (actor_seed<k>.npz, "
                                                  "offrl.networks.export_actor) have no LayerNorm")
-        if self.fused_critic and not self.critic_layer_norm:
-            raise FieldError("fused_critic", "needs critic_layer_norm: the fused kernel includes the LayerNorm")
 
 
 # CORL's algorithms/offline/rebrac.py `Config`: each key and the field it sets (docs/corl_compat.md)
@@ -99,7 +94,6 @@ REBRAC_SWEEPABLE = tuple(f"rebrac.{name}" for name in ("actor_lr", "critic_lr", 
 class ReBRACConfig(TrainConfig):
     algorithm: ClassVar[str] = "rebrac"  # what its run folders hold (run.json)
     sweepable: ClassVar[tuple[str, ...]] = REBRAC_SWEEPABLE
-    resume_overrides: ClassVar[tuple[str, ...]] = ("rebrac.fused_critic",)  # kernels, not what is trained
     corl_keys: ClassVar[dict] = REBRAC_CORL_KEYS
     normalize_states: bool = False  # raw states, as CORL's ReBRAC
     rebrac: ReBRACParams = field(default_factory=ReBRACParams)
@@ -131,7 +125,7 @@ class ActorCritic(NamedTuple):
     def create(cls, p: ReBRACParams, action_dim: int) -> "ActorCritic":
         hidden = (p.hidden_dim,) * p.num_layers
         return cls(DeterministicActor(action_dim, hidden, p.actor_layer_norm),
-                   CriticEnsemble(p.num_critics, hidden, p.critic_layer_norm, fused=p.fused_critic),
+                   CriticEnsemble(p.num_critics, hidden, p.critic_layer_norm),
                    optax.adam(p.actor_lr), optax.adam(p.critic_lr), p)
 
     def init(self, key: jax.Array, obs_dim: int, action_dim: int) -> ReBRACState:

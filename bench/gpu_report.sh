@@ -5,9 +5,8 @@
 #
 # 1. hopper datasets from the collector (random; "medium" from the SAC policy; "mixed": the policy with noise 0.3)
 #    collected on the CPUs while the GPU runs the ReBRAC speed table (1, 5, 10 seeds; CORL's loop; unroll 1 and 4;
-#    the fused critic layers; sweep members against seeds);
-#    then, alone: kernels per ReBRAC update and per-leaf vs flat Adam (bench/profile_rebrac.py), a critic layer
-#    as XLA's kernels against one Pallas kernel (bench/fused_layer.py), and the LSTM
+#    sweep members against seeds);
+#    then, alone: kernels per ReBRAC update and per-leaf vs flat Adam (bench/profile_rebrac.py), and the LSTM
 #    encoder's two schedules (bench/lstm_wavefront.py; world_model.lstm_schedule's default, auto, takes the
 #    wavefront on a GPU: pass layers if this says the wavefront is slower there);
 # 2. stage 1 on the three datasets (report.json: time, R^2 per horizon step);
@@ -26,10 +25,9 @@ collect() { [ -f "$1" ] || python -W ignore -m offrl.collect --env hopper --out 
 ( collect "$D/hopper_medium.hdf5" --policy "$POLICY" --steps 1000000 --workers 8
   collect "$D/hopper_random.hdf5" --policy random --steps 200000 --workers 4 --seed 1
   collect "$D/hopper_mixed.hdf5" --policy "$POLICY" --noise 0.3 --steps 300000 --workers 4 --seed 2 ) > "$OUT/collect.log" 2>&1 &
-python bench/rebrac_speed.py --seeds 1 5 10 --unroll 1 4 --epochs 3 --baseline --fused --sweep | tee "$OUT/bench_rebrac.md"
+python bench/rebrac_speed.py --seeds 1 5 10 --unroll 1 4 --epochs 3 --baseline --sweep | tee "$OUT/bench_rebrac.md"
 wait
 python -W ignore bench/profile_rebrac.py --seeds 1 10 | tee "$OUT/profile_rebrac.md"
-python -W ignore bench/fused_layer.py | tee "$OUT/fused_layer.md"
 python -W ignore bench/lstm_wavefront.py | tee "$OUT/lstm_schedule.md"
 WM=(--world_model.datasets "[]" --world_model.cache_dir "$OUT/world_models"
     --world_model.dataset_paths "[$D/hopper_random.hdf5,$D/hopper_medium.hdf5,$D/hopper_mixed.hdf5]"

@@ -1,14 +1,14 @@
 """ReBRAC training speed: updates per second on a 1M-transition dataset for 1, 10, 30 and 100 vmapped seeds.
 
     python bench/rebrac_speed.py [--seeds 1 10 30 100] [--epochs 3] [--size 1000000] [--unroll 1 4] [--baseline] \
-        [--fused] [--sweep]
+        [--sweep]
     python bench/rebrac_speed.py --cost [--seeds 1 10 100]     # XLA's FLOP and byte counts per seed-update
 
 Runs on JAX's default backend (JAX_PLATFORMS=cpu forces the CPU) on random data with hopper's shapes. Each row
 times whole jitted epochs of `--updates` updates after a warm-up epoch, evaluation excluded. Extra rows, in the same
 process: `--baseline` CORL's loop structure (a fori_loop with a per-update lax.cond) over the same networks and
-losses; `--fused` the critics' hidden layers as Pallas kernels (`rebrac.fused_critic`); `--sweep` N members of a
-BC-coefficient sweep (offrl/sweep.py) in place of N seeds, the coefficients traced as a sweep run trains them.
+losses; `--sweep` N members of a BC-coefficient sweep (offrl/sweep.py) in place of N seeds, the coefficients
+traced as a sweep run trains them.
 
 `--cost` prints instead XLA's `cost_analysis()` FLOPs and bytes accessed (an estimate) per seed-update, from one
 policy_freq group (XLA counts a loop body once) on one batch of rows (XLA's CPU count charges a gather with the
@@ -112,7 +112,6 @@ def main() -> None:
     parser.add_argument("--batch_size", type=int, default=1024)
     parser.add_argument("--unroll", type=int, nargs="+", default=[1])
     parser.add_argument("--baseline", action="store_true")
-    parser.add_argument("--fused", action="store_true", help="also time the fused critic layers (rebrac.fused_critic)")
     parser.add_argument("--sweep", action="store_true", help="also time sweep members (traced BC coefficients)")
     parser.add_argument("--cost", action="store_true", help="print XLA's FLOPs and bytes per seed-update, no timing")
     args = parser.parse_args()
@@ -132,10 +131,6 @@ def main() -> None:
     data = random_dataset(args.size)
     plain = lambda net, epoch: (lambda k: net.init(k, OBS_DIM, ACTION_DIM), epoch, first_keys)
     variants = [(f"scan, unroll {u}", plain(ac, make_epoch(ac, args.updates, u))) for u in args.unroll]
-    if args.fused:
-        fused = ActorCritic.create(ReBRACParams(batch_size=args.batch_size, fused_critic=True), ACTION_DIM)
-        variants += [(f"scan, unroll {u}, fused critic", plain(fused, make_epoch(fused, args.updates, u)))
-                     for u in args.unroll]
     if args.sweep:
         for u in args.unroll:
             members = SweepMembers(args.batch_size, args.updates, u)

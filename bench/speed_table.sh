@@ -5,17 +5,15 @@
 #   CORL_SCRIPT=.corl/rebrac.py DATA=data/hopper_random.hdf5 OUT=speed_table bash bench/speed_table.sh
 #
 # Steps, in the order of what matters most when GPU time is short (SKIP="name ..." leaves steps out):
-#   fused_check     bench/fused_layer.py --check: the Pallas critic layer against XLA's on this GPU
 #   corl            bench/corl_processes.py: CORL's own ReBRAC as 1, 10, 30 processes, ours at N seeds after each N
 #                   (needs CORL_SCRIPT, CORL's algorithms/offline/rebrac.py; see that bench's docstring)
-#   rebrac_speed    bench/rebrac_speed.py --fused --sweep: seeds, fused critic layers and sweep members
+#   rebrac_speed    bench/rebrac_speed.py --sweep: seeds and sweep members
 #   morebrac_speed  bench/morebrac_speed.py: MoReBRAC's hybrid epochs against ReBRAC's, sensitivity scopes window
 #                   and last (needs DATA, a D4RL-format hopper file; its stage 1 is a short one, cached in OUT/wm)
 #   morebrac_parts  bench/morebrac_speed.py --breakdown: a round step's vetting checks, buffer writes and a ReBRAC
 #                   update timed apart (one seed, fresh weights, no data): where a hybrid epoch's time goes
 #   morebrac_memory bench/morebrac_speed.py --memory: a synthesis round's memory per seed at perturbation batches
 #                   0 (all at once), 5 (the default) and 2, which bounds the seeds that fit on the card
-#   fused_layer     bench/fused_layer.py: one critic layer as XLA's kernels against one Pallas kernel
 #   mjx_speed       bench/mjx_speed.py: evaluation (3 seeds x 10 episodes) and a 1M-step collection, Gymnasium
 #                   against MJX (needs gymnasium, mujoco and mujoco-mjx installed)
 # Smaller runs for a shorter time budget: SEEDS (rebrac_speed's seed counts, default "1 10 30"), CORL_PROCS
@@ -42,29 +40,25 @@ date -u +%FT%TZ > "$OUT/start"
 WM=(--world_model.datasets "[]" --world_model.dataset_paths "[${DATA:-}]" --world_model.cache_dir "$OUT/wm")
 MB=(--config configs/hopper_medium.yaml --dataset_path "${DATA:-}" "${WM[@]}")
 if [ -n "${TOY:-}" ]; then
-  step fused_check 120 python -W ignore bench/fused_layer.py --check --members 2 --batch 64 --width 32
   step corl 420 python -W ignore bench/corl_processes.py --corl_script "${CORL_SCRIPT:-}" --processes 1 2 --epochs 3 \
     --updates 6 --size 5000 --ours --out "$OUT/corl_logs"
   step rebrac_speed 300 python -W ignore bench/rebrac_speed.py --seeds 1 2 --epochs 1 --updates 2 --size 5000 \
-    --batch_size 64 --fused --sweep
+    --batch_size 64 --sweep
   step morebrac_speed 300 python -W ignore bench/morebrac_speed.py "${MB[@]}" --world_model.max_epochs 1 \
     --world_model.steps_per_epoch 5 --world_model.vae_steps 5 --world_model.lstm_layers 2 --epochs 1 --rollouts 100 \
     --updates_per_epoch 10 --morebrac.rollouts 100 --morebrac.synth_every 10
   step morebrac_parts 180 python -W ignore bench/morebrac_speed.py --breakdown --env hopper --morebrac.rollouts 100 \
     --world_model.lstm_layers 2 --updates_per_epoch 10 --morebrac.synth_every 10 --repeats 2
   step morebrac_memory 120 python -W ignore bench/morebrac_speed.py --memory 0 5 --env hopper --morebrac.rollouts 100
-  step fused_layer 120 python -W ignore bench/fused_layer.py --members 2 --batch 64 --width 32 --layers 4
   step mjx_speed 240 python -W ignore bench/mjx_speed.py --seeds 1 --episodes 2 --collect_steps 2000 --workers 2
 else
-  step fused_check 60 python -W ignore bench/fused_layer.py --check
   step corl 420 python -W ignore bench/corl_processes.py --corl_script "${CORL_SCRIPT:-}" --processes ${CORL_PROCS:-1 10 30} \
     --epochs "${CORL_EPOCHS:-6}" --ours --out "$OUT/corl_logs"
-  step rebrac_speed 240 python -W ignore bench/rebrac_speed.py --seeds $SEEDS --epochs 2 --fused --sweep
+  step rebrac_speed 240 python -W ignore bench/rebrac_speed.py --seeds $SEEDS --epochs 2 --sweep
   step morebrac_speed 270 python -W ignore bench/morebrac_speed.py "${MB[@]}" --world_model.max_epochs 2 \
     --world_model.steps_per_epoch 300 --world_model.vae_steps 2000 --epochs 3 --rollouts 10000 50000
   step morebrac_parts 150 python -W ignore bench/morebrac_speed.py --breakdown --env hopper
   step morebrac_memory 120 python -W ignore bench/morebrac_speed.py --memory 0 5 2 --env hopper
-  step fused_layer 150 python -W ignore bench/fused_layer.py
   step mjx_speed 300 python -W ignore bench/mjx_speed.py --collect_steps 1000000 --workers 16 --mjx_workers 1000
 fi
 date -u +%FT%TZ > "$OUT/DONE"

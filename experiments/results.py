@@ -25,7 +25,8 @@ from offrl.datasets import dataset_name
 from offrl.envs import DATASET_TYPES, ENV_SPECS, parse_dataset_name
 from offrl.plotting import eval_curve
 
-# Fields pooled runs may differ in: seeds, bookkeeping, and kernel choices that agree up to rounding.
+# Fields pooled runs may differ in: seeds, bookkeeping, and kernel choices that agree up to rounding (with
+# rebrac.fused_critic, retired, which older run folders still hold).
 POOL_IGNORES = {"seed", "num_seeds", "output_dir", "run_name", "wandb_mode", "wandb_project", "wandb_group",
                 "wandb_name", "resume",
                 "scan_unroll", "num_devices", "time_limit_minutes", "world_model.cache_dir",

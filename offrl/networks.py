@@ -17,8 +17,6 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from offrl import fused
-
 
 def pytorch_uniform(key, shape, dtype=jnp.float32):
     bound = 1.0 / np.sqrt(shape[0])
@@ -84,43 +82,18 @@ class Critic(nn.Module):
 
 
 class CriticEnsemble(nn.Module):
-    """`num_critics` independent critics evaluated in one batched call; output [num_critics, batch]. With `fused`,
-    each LayerNorm hidden-to-hidden layer is one Pallas kernel (offrl.fused), equal up to float rounding."""
+    """`num_critics` independent critics evaluated in one batched call; output [num_critics, batch]."""
 
     num_critics: int = 2
     hidden_dims: Sequence[int] = (256, 256, 256)
     layer_norm: bool = True
     torch_init: bool = False
-    fused: bool = False
 
     @nn.compact
     def __call__(self, obs, action):
-        if self.fused and not self.layer_norm:
-            raise ValueError("the fused critic layers include LayerNorm: use fused=False without layer_norm")
         ensemble = nn.vmap(Critic, variable_axes={"params": 0}, split_rngs={"params": True},
                            in_axes=None, out_axes=0, axis_size=self.num_critics)
-        critics = ensemble(self.hidden_dims, self.layer_norm, self.torch_init)
-        if self.fused and not self.is_initializing():
-            return fused_critic_ensemble(self.variables["params"][critics.name]["MLP_0"], obs, action)
-        return critics(obs, action)
-
-
-def fused_critic_ensemble(mlp, obs, action):
-    """CriticEnsemble's output from its vmapped MLP parameters (a leading member axis on every leaf): the input
-    layer and the output layer in XLA, the hidden-to-hidden layers through offrl.fused where their sizes fit."""
-    x = jnp.concatenate([obs, action], axis=-1)
-    lead, x = x.shape[:-1], x.reshape(-1, x.shape[-1])
-    depth = sum(name.startswith("Dense") for name in mlp) - 1
-    first, norm = mlp["Dense_0"], mlp["LayerNorm_0"]
-    h = fused.relu_layer_norm(jnp.einsum("bk,mkn->mbn", x, first["kernel"]) + first["bias"][:, None],
-                              norm["scale"][:, None], norm["bias"][:, None])
-    for i in range(1, depth):
-        dense, norm = mlp[f"Dense_{i}"], mlp[f"LayerNorm_{i}"]
-        layer = fused.fused_hidden_layer if fused.fusable(h.shape[1], h.shape[2]) else fused.xla_layer
-        h = layer(h, dense["kernel"], dense["bias"], norm["scale"], norm["bias"])
-    out = mlp[f"Dense_{depth}"]
-    q = jnp.einsum("mbk,mkn->mbn", h, out["kernel"]) + out["bias"][:, None]
-    return q[..., 0].reshape(q.shape[0], *lead)
+        return ensemble(self.hidden_dims, self.layer_norm, self.torch_init)(obs, action)
 
 
 class Learner(NamedTuple):

@@ -10,7 +10,7 @@ import pytest
 import yaml
 
 import offrl.training
-from algorithms import rebrac, td3_bc
+from algorithms import morebrac, rebrac, td3_bc
 from experiments.results import dataset_row, find_runs, group_cells
 from offrl.config import ConfigError
 from offrl.run_dir import (
@@ -79,13 +79,29 @@ def test_resume_refuses_another_config_file_and_changed_settings(finished, tmp_p
     assert yaml.safe_load((folder / "config.yaml").read_text())["rebrac"]["hidden_dim"] == 16
 
 
-def test_resume_may_switch_the_fused_critic_kernels_only():
-    """rebrac.fused_critic changes kernels, not the networks, so a resumed run may switch it (ReBRACConfig's
+def test_resume_may_change_what_is_not_trained_only():
+    """morebrac.perturbation_batch changes memory, not the networks, so a resumed run may change it (the class's
     resume_overrides); a changed network size is still refused, and the message names what may change."""
-    saved = rebrac.ReBRACConfig()
-    check_resume_overrides(saved, dataclasses.replace(saved, rebrac=rebrac.ReBRACParams(fused_critic=True)), "run")
-    with pytest.raises(ConfigError, match=r"cannot change rebrac.hidden_dim .*rebrac.fused_critic may change"):
+    saved = morebrac.MoReBRACConfig()
+    check_resume_overrides(saved, dataclasses.replace(saved, morebrac=dataclasses.replace(
+        saved.morebrac, perturbation_batch=2)), "run")
+    with pytest.raises(ConfigError, match=r"cannot change rebrac.hidden_dim .*morebrac.perturbation_batch may "
+                                          r"change"):
         check_resume_overrides(saved, dataclasses.replace(saved, rebrac=rebrac.ReBRACParams(hidden_dim=32)), "run")
+
+
+def test_a_run_folder_with_a_retired_field_resumes_and_the_command_line_refuses_it(finished, tmp_path):
+    """rebrac.fused_critic was a field once (offrl.config.RETIRED_FIELDS): older run folders' config.yaml still
+    holds it, so resuming one drops it; asked for on the command line, it is refused with the reason."""
+    folder = copy_of(finished, tmp_path)
+    config = yaml.safe_load((folder / "config.yaml").read_text())
+    config["rebrac"]["fused_critic"] = True
+    (folder / "config.yaml").write_text(yaml.safe_dump(config, sort_keys=False))
+    assert rebrac.main(["--resume", str(folder), "--num_epochs", "3"])["updates"] == 12
+    assert "fused_critic" not in yaml.safe_load((folder / "config.yaml").read_text())["rebrac"]
+    with pytest.raises(ConfigError, match=r"--rebrac.fused_critic no longer exists: the fused Pallas critic "
+                                          r"layers were removed.*leave it out"):
+        rebrac.main(["--rebrac.fused_critic", "true", *TINY])
 
 
 def corrupt(path, how):

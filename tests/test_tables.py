@@ -11,9 +11,10 @@ import time
 
 import numpy as np
 import pytest
+import yaml
 
 from algorithms.morebrac import MoReBRACConfig, MoReBRACParams
-from algorithms.rebrac import ReBRACConfig, ReBRACParams
+from algorithms.rebrac import ReBRACConfig
 from experiments import registry
 from experiments.results import TableError, find_runs, group_cells
 from experiments.runner import PlannedRun, plan_runs
@@ -123,8 +124,10 @@ def test_builder_prints_the_run_folders_of_each_cell(paper_runs, tmp_path, capsy
 
 def test_pooled_seeds_give_the_std_over_all_of_them(tmp_path):
     write_run(tmp_path, "a", "rebrac", [10, 20], seed=0)
-    write_run(tmp_path, "b", "rebrac", [30, 40], seed=2, scan_unroll=4,  # speed knobs: may differ
-              rebrac=ReBRACParams(fused_critic=True))
+    b = write_run(tmp_path, "b", "rebrac", [30, 40], seed=2, scan_unroll=4)  # speed knobs: may differ
+    config = yaml.safe_load((b / "config.yaml").read_text())
+    config["rebrac"]["fused_critic"] = True  # a retired kernel switch, still in older run folders
+    (b / "config.yaml").write_text(yaml.safe_dump(config, sort_keys=False))
     (cell,) = group_cells(find_runs([tmp_path])).values()
     assert sorted(cell.seeds) == [0, 1, 2, 3]
     assert cell.mean == 25.0 and cell.std == pytest.approx(np.std([10, 20, 30, 40]))
