@@ -20,6 +20,7 @@ import numpy as np
 
 from algorithms.rebrac import (
     REBRAC_CORL_KEYS,
+    REBRAC_RETIRED,
     REBRAC_SWEEPABLE,
     ActorCritic,
     ReBRACParams,
@@ -149,6 +150,7 @@ def threshold_order_warning(p: "MoReBRACParams") -> str:
 class MoReBRACConfig(TrainConfig):
     algorithm: ClassVar[str] = "morebrac"  # what its run folders hold (run.json)
     corl_hints: ClassVar[dict] = REBRAC_CORL_KEYS  # CORL's ReBRAC flags name this `rebrac` section's fields
+    retired_fields: ClassVar[dict[str, str]] = REBRAC_RETIRED
     resume_overrides: ClassVar[tuple[str, ...]] = ("morebrac.perturbation_batch",)  # memory, not what is trained
     # thresholds are calibrated per setting and read as per-member arrays (`member_sweep`)
     sweepable: ClassVar[tuple[str, ...]] = REBRAC_SWEEPABLE + tuple(f"morebrac.{name}" for name in (

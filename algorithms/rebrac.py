@@ -86,6 +86,11 @@ REBRAC_CORL_KEYS = {
     "train_seed": corl.field("seed"),
     "eval_seed": corl.field("eval_seed"),
 }
+# Fields of the rebrac section that were removed (TrainConfig.retired_fields); MoReBRAC's section is the same.
+REBRAC_RETIRED = {
+    "rebrac.fused_critic": "the fused Pallas critic layers were removed, being slower than XLA's kernels on an H200 "
+                           "at 1, 10 and 100 seeds (docs/benchmarks.md); they changed kernels, not what is trained",
+}
 REBRAC_SWEEPABLE = tuple(f"rebrac.{name}" for name in ("actor_lr", "critic_lr", "gamma", "tau", "policy_noise",
                                                          "noise_clip", "actor_bc_coef", "critic_bc_coef"))
 
@@ -94,6 +99,7 @@ REBRAC_SWEEPABLE = tuple(f"rebrac.{name}" for name in ("actor_lr", "critic_lr", 
 class ReBRACConfig(TrainConfig):
     algorithm: ClassVar[str] = "rebrac"  # what its run folders hold (run.json)
     sweepable: ClassVar[tuple[str, ...]] = REBRAC_SWEEPABLE
+    retired_fields: ClassVar[dict[str, str]] = REBRAC_RETIRED
     corl_keys: ClassVar[dict] = REBRAC_CORL_KEYS
     normalize_states: bool = False  # raw states, as CORL's ReBRAC
     rebrac: ReBRACParams = field(default_factory=ReBRACParams)

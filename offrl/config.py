@@ -27,17 +27,10 @@ class ConfigError(ExpectedError, ValueError):
     exit_code = 2
 
 
-# Fields that existed once, with why they went. Run folders written before keep them in their config.yaml, so a
-# file's value is dropped on load (none of them changed what a run trains); the command line refuses them.
-RETIRED_FIELDS = {
-    "rebrac.fused_critic": "the fused Pallas critic layers were removed, being slower than XLA's kernels on an H200 "
-                           "at 1, 10 and 100 seeds (docs/benchmarks.md); they changed kernels, not what is trained",
-}
-
-
-def drop_retired(tree: dict) -> None:
-    """Remove RETIRED_FIELDS from a config file's mapping, in place."""
-    for dotted in RETIRED_FIELDS:
+def drop_retired(tree: dict, retired) -> None:
+    """Remove the dotted fields `retired` names (a config class's `retired_fields`) from a file's mapping, in place:
+    older run folders' config.yaml still hold them."""
+    for dotted in retired:
         *parents, leaf = dotted.split(".")
         node = tree
         for key in parents:
@@ -231,8 +224,9 @@ def parse_options(config_class: type, argv: list[str] | None = None,
         guesses = {}
         for token in unknown:
             name = token[2:].partition("=")[0] if token.startswith("--") else ""
-            if name in RETIRED_FIELDS:
-                refuse(f"--{name} no longer exists: {RETIRED_FIELDS[name]}; leave it out")
+            retired = getattr(config_class, "retired_fields", {})
+            if name in retired:
+                refuse(f"--{name} no longer exists: {retired[name]}; leave it out")
             guess = name and nearest_option(name, names, hints or {})
             if guess:
                 guesses[name] = guess
@@ -275,7 +269,7 @@ def build_config(config_class: type, sections, raw, options: dict, source: str):
     sections = own if sections is None else (sections,) if isinstance(sections, str) else tuple(sections)
     assert set(sections) <= set(own), f"{sections} are not all sections of {config_class.__name__}"
     tree = copy.deepcopy(select_fields(raw, config_class, sections, source))  # options must not change `raw`
-    drop_retired(tree)
+    drop_retired(tree, getattr(config_class, "retired_fields", {}))
     if tree.pop("resume", None):
         raise ConfigError(f"{source}: resume is set in the file; continue a run with --resume DIR on the command "
                           f"line instead")

@@ -52,6 +52,9 @@ class TrainConfig:
     algorithm: ClassVar[str] = ""  # the algorithm a subclass trains, as its run folders name it
     # A subclass's dotted fields that, like RESUME_OVERRIDES, change how it runs and not what it trains.
     resume_overrides: ClassVar[tuple[str, ...]] = ()
+    # Dotted fields that existed once, with why they went ({field: reason}). None changed what a run trains, so a
+    # config file's value is dropped on load (older run folders hold them); the command line refuses them.
+    retired_fields: ClassVar[dict[str, str]] = {}
     # The dotted fields `--sweep` may vary: floats the algorithm reads as arrays, never in shapes or control flow.
     sweepable: ClassVar[tuple[str, ...]] = ()
     # Why a field or a whole section cannot be swept, where its type alone does not say (offrl.sweep.refusal).

@@ -91,7 +91,7 @@ def test_resume_may_change_what_is_not_trained_only():
 
 
 def test_a_run_folder_with_a_retired_field_resumes_and_the_command_line_refuses_it(finished, tmp_path):
-    """rebrac.fused_critic was a field once (offrl.config.RETIRED_FIELDS): older run folders' config.yaml still
+    """rebrac.fused_critic was a field once (ReBRACConfig.retired_fields): older run folders' config.yaml still
     holds it, so resuming one drops it; asked for on the command line, it is refused with the reason."""
     folder = copy_of(finished, tmp_path)
     config = yaml.safe_load((folder / "config.yaml").read_text())
