@@ -221,10 +221,9 @@ def parse_options(config_class: type, argv: list[str] | None = None,
     options, unknown = parser.parse_known_args(argv)
     if unknown:
         names = [a.dest for a in parser._actions if a.option_strings and a.dest != "help"]
-        guesses = {}
+        guesses, retired = {}, getattr(config_class, "retired_fields", {})
         for token in unknown:
             name = token[2:].partition("=")[0] if token.startswith("--") else ""
-            retired = getattr(config_class, "retired_fields", {})
             if name in retired:
                 refuse(f"--{name} no longer exists: {retired[name]}; leave it out")
             guess = name and nearest_option(name, names, hints or {})
